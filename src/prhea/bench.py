@@ -1,0 +1,183 @@
+"""Throughput of the planner against raw MuJoCo and the original's Gymnasium loop.
+
+All three are measured in one run, on the states of a real RHEA episode, in simulator steps per second
+(one simulator step is one env step, `frame_skip` MuJoCo steps):
+- planner: full RHEA cycles (CMA-ES, forward model, rewards, fitness);
+- raw MuJoCo: `mujoco.rollout` of the same number of NP x H sequences with the same threads,
+  no rewards, no optimiser: the ceiling;
+- Gymnasium loop: what the paper's original did, `set_state(qpos, qvel)` then `env.step` for
+  each individual, one thread, stopping at terminal states.
+The three are interleaved state by state so that machine noise hits them alike.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from prhea.config import PlannerConfig
+from prhea.planner import Planner
+from prhea.sim.mujoco import SimState, make_env, make_forward_model
+
+
+@dataclass(frozen=True)
+class BenchResult:
+    env_id: str
+    threads: int
+    horizon: int
+    population_size: int
+    generations: int
+    states: int
+    planner: float
+    raw: float
+    gym_loop: float
+    simulate_share: float
+
+    def as_dict(self) -> dict:
+        return {
+            "env": self.env_id,
+            "threads": self.threads,
+            "horizon": self.horizon,
+            "population_size": self.population_size,
+            "generations": self.generations,
+            "states": self.states,
+            "planner_steps_per_s": round(self.planner, 1),
+            "raw_mujoco_steps_per_s": round(self.raw, 1),
+            "gym_loop_steps_per_s": round(self.gym_loop, 1),
+            "planner_vs_raw": round(self.planner / self.raw, 3),
+            "planner_vs_gym_loop": round(self.planner / self.gym_loop, 3),
+            "raw_vs_gym_loop": round(self.raw / self.gym_loop, 3),
+            "planner_time_in_simulation": round(self.simulate_share, 3),
+        }
+
+
+class RawMujoco:
+    """`mujoco.rollout` of whole sequences: the speed of MuJoCo itself on `threads` threads."""
+
+    def __init__(self, model: mujoco.MjModel, frame_skip: int, threads: int) -> None:
+        self.model, self.frame_skip = model, frame_skip
+        self.pool = mj_rollout.Rollout(nthread=threads if threads > 1 else 0)
+        self.datas = [mujoco.MjData(model) for _ in range(threads)]
+
+    def run(self, state: SimState, actions: np.ndarray) -> int:
+        n, horizon, _ = actions.shape
+        nstep = horizon * self.frame_skip
+        control = np.ascontiguousarray(np.repeat(actions, self.frame_skip, axis=1))
+        out = np.empty((n, nstep, state.physics.size))
+        sensordata = np.empty((n, nstep, self.model.nsensordata))
+        self.pool.rollout(
+            [self.model] * n,
+            self.datas,
+            np.repeat(state.physics[None], n, axis=0),
+            control,
+            control_spec=mujoco.mjtState.mjSTATE_CTRL.value,
+            skip_checks=True,
+            nstep=nstep,
+            initial_warmstart=np.repeat(state.warmstart[None], n, axis=0),
+            state=out,
+            sensordata=sensordata,
+        )
+        return n * horizon
+
+    def close(self) -> None:
+        self.pool.close()
+
+
+def gym_loop(env: gym.Env, state: SimState, actions: np.ndarray) -> int:
+    """The original's evaluation: set_state(qpos, qvel) and env.step per individual."""
+    unwrapped = env.unwrapped
+    qpos = state.record["qpos"]
+    qvel = state.record["qvel"]
+    steps = 0
+    for sequence in actions:
+        unwrapped.set_state(qpos, qvel)
+        for action in sequence:
+            _, _, terminated, _, _ = unwrapped.step(action)
+            steps += 1
+            if terminated:
+                break
+    return steps
+
+
+def run_bench(
+    env_id: str,
+    threads: int | None = None,
+    horizon: int = 20,
+    generations: int = 20,
+    states: int = 10,
+    seed: int = 0,
+    backend: str = "auto",
+    progress: Callable[[], None] | None = None,
+) -> BenchResult:
+    """Play `states` steps of a real RHEA episode, timing at each state one planning cycle,
+    the same number of raw-MuJoCo generations, and one Gymnasium-loop generation."""
+    env = make_env(env_id)
+    model = make_forward_model(env, threads, backend)
+    planner = Planner(
+        model, PlannerConfig(horizon=horizon, generations=generations), np.random.default_rng(seed)
+    )
+    raw = RawMujoco(model.model, model.frame_skip, model.threads)
+    loop_env = gym.make(env_id)
+    loop_env.reset(seed=seed)
+    rng = np.random.default_rng(seed + 1)
+    shape = (planner.population_size, horizon, model.action_dim)
+    span = model.action_high - model.action_low
+    center = (model.action_high + model.action_low) / 2
+
+    def random_sequences() -> np.ndarray:
+        actions = center + 0.3 * span * rng.standard_normal(shape)
+        return np.clip(actions, model.action_low, model.action_high)
+
+    totals = {"planner": [0, 0.0], "raw": [0, 0.0], "gym": [0, 0.0]}
+    simulate_seconds = 0.0
+    episode = 0
+    env.reset(seed=seed)
+    try:
+        planner.plan(model.capture(env.unwrapped.data))  # warm-up: first-call allocations
+        planner.reset()
+        for _ in range(states):
+            state = model.capture(env.unwrapped.data)
+            t0 = time.perf_counter()
+            plan = planner.plan(state)
+            totals["planner"][1] += time.perf_counter() - t0
+            totals["planner"][0] += plan.sim_steps
+            simulate_seconds += plan.sim_seconds
+            for _ in range(generations):
+                actions = random_sequences()
+                t0 = time.perf_counter()
+                totals["raw"][0] += raw.run(state, actions)
+                totals["raw"][1] += time.perf_counter() - t0
+            actions = random_sequences()
+            t0 = time.perf_counter()
+            totals["gym"][0] += gym_loop(loop_env, state, actions)
+            totals["gym"][1] += time.perf_counter() - t0
+            _, _, terminated, truncated, _ = env.step(plan.actions[0])
+            planner.advance(1)
+            if terminated or truncated:
+                episode += 1
+                env.reset(seed=seed + episode)
+                planner.reset()
+            if progress is not None:
+                progress()
+    finally:
+        raw.close()
+        model.close()
+    rate = {k: steps / seconds for k, (steps, seconds) in totals.items()}
+    return BenchResult(
+        env_id=env_id,
+        threads=model.threads,
+        horizon=horizon,
+        population_size=shape[0],
+        generations=generations,
+        states=states,
+        planner=rate["planner"],
+        raw=rate["raw"],
+        gym_loop=rate["gym"],
+        simulate_share=simulate_seconds / totals["planner"][1],
+    )

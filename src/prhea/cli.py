@@ -1,0 +1,322 @@
+"""The `prhea` command line: thin wrappers over play and bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import NoReturn
+
+import numpy as np
+
+from prhea.config import PlannerConfig
+from prhea.optim.cmaes import OPTIMIZERS
+from prhea.sim.mujoco import BACKENDS
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments get one line on stderr and exit status 2, never a usage dump."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _at_least(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def _add_planner_options(parser: argparse.ArgumentParser, generations: int) -> None:
+    group = parser.add_argument_group("planner (paper defaults)")
+    group.add_argument(
+        "--horizon", type=_at_least(1), default=20, help="planning horizon H in env steps"
+    )
+    group.add_argument(
+        "--generations",
+        type=_at_least(1),
+        default=generations,
+        help="CMA-ES generations NG per planning cycle",
+    )
+    group.add_argument(
+        "--population-size",
+        type=_at_least(2),
+        default=None,
+        help="CMA-ES population NP (default 4 + floor(3 ln D), D = H x action dim)",
+    )
+    group.add_argument(
+        "--gamma", type=_probability, default=0.99, help="discount factor of the fitness"
+    )
+    group.add_argument(
+        "--reward-scale",
+        type=_positive_float,
+        default=0.1,
+        help="rewards are multiplied by this in the fitness (scores stay in env units)",
+    )
+    group.add_argument(
+        "--sigma-scale",
+        type=_positive_float,
+        default=0.3,
+        help="CMA-ES initial step size as a fraction of each action's range",
+    )
+    group.add_argument(
+        "--optimizer",
+        choices=sorted(OPTIMIZERS),
+        default="cmaes",
+        help="sequence optimiser: prhea's own CMA-ES (fast) or pycma (reference)",
+    )
+    group.add_argument(
+        "--threads",
+        type=_at_least(1),
+        default=None,
+        help="simulation threads (default: all cores available to this process)",
+    )
+
+
+def _planner_config(args: argparse.Namespace) -> PlannerConfig:
+    return PlannerConfig(
+        horizon=args.horizon,
+        generations=args.generations,
+        population_size=args.population_size,
+        gamma=args.gamma,
+        reward_scale=args.reward_scale,
+        sigma_scale=args.sigma_scale,
+        optimizer=args.optimizer,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="prhea",
+        description="Rolling-horizon evolution (RHEA, p-RHEA) on an exact, native copy of "
+        "a Gymnasium MuJoCo env.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    play = sub.add_parser(
+        "play",
+        help="plan and play episodes in the real Gymnasium env",
+        description="Play episodes in the real Gymnasium env: every step, copy the env's "
+        "state into the planner's simulator, plan one cycle, and execute the first action.",
+    )
+    play.add_argument("env_id", help="Gymnasium id, e.g. Hopper-v5")
+    play.add_argument(
+        "--algo", choices=["rhea"], default="rhea", help="planning algorithm (rhea: no priors)"
+    )
+    play.add_argument(
+        "--episodes", type=_at_least(1), default=1, help="number of episodes to play"
+    )
+    play.add_argument(
+        "--seed", type=_at_least(0), default=0, help="episode i resets with seed + i"
+    )
+    play.add_argument(
+        "--max-steps",
+        type=_at_least(1),
+        default=None,
+        help="stop each episode after this many steps (default: the env's time limit)",
+    )
+    play.add_argument(
+        "--save-trajectories",
+        type=Path,
+        metavar="DIR",
+        default=None,
+        help="write one .npz per episode (env_id, seed, actions, rewards) into DIR",
+    )
+    play.add_argument(
+        "--json", action="store_true", help="print one JSON object on stdout and nothing else"
+    )
+    play.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_planner_options(play, generations=20)
+
+    bench = sub.add_parser(
+        "bench",
+        help="measure planner, raw MuJoCo and Gymnasium-loop throughput",
+        description="Measure, in one run on states of a real episode, the simulator steps/s "
+        "of the planner, of raw MuJoCo (mujoco.rollout, same threads) and of the original's "
+        "Gymnasium set_state + step loop, and print their ratios.",
+    )
+    bench.add_argument("env_id", help="Gymnasium id, e.g. Hopper-v5")
+    bench.add_argument(
+        "--states", type=_at_least(1), default=10, help="number of episode states to time on"
+    )
+    bench.add_argument("--seed", type=_at_least(0), default=0, help="episode and planner seed")
+    bench.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    bench.add_argument(
+        "--horizon", type=_at_least(1), default=20, help="planning horizon H in env steps"
+    )
+    bench.add_argument(
+        "--generations", type=_at_least(1), default=20, help="generations per timed cycle"
+    )
+    bench.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="auto",
+        help="forward model: auto (fastest exact), rollout, threads or env-copy",
+    )
+    bench.add_argument(
+        "--threads",
+        type=_at_least(1),
+        default=None,
+        help="simulation threads (default: all cores available to this process)",
+    )
+    return parser
+
+
+def _progress(total: int | None, desc: str, disable: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step", file=sys.stderr, disable=disable, leave=False)
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    from prhea.play import play_episode, save_trajectory
+    from prhea.planner import Planner
+    from prhea.sim.mujoco import make_env, make_forward_model
+
+    config = _planner_config(args)
+    env = make_env(args.env_id)
+    limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 1000
+    max_steps = args.max_steps or limit
+    model = make_forward_model(env, args.threads)
+    population_size = Planner(model, config, np.random.default_rng(0)).population_size
+    episodes = []
+    quiet = args.json or args.no_progress
+    try:
+        for i in range(args.episodes):
+            seed = args.seed + i
+            planner = Planner(model, config, np.random.default_rng(seed))
+            bar = _progress(max_steps, f"episode {i + 1}/{args.episodes} seed {seed}", quiet)
+
+            def on_step(step: int, score: float, sim_steps: int, rate: float, bar=bar) -> None:
+                bar.update(1)
+                bar.set_postfix(ret=f"{score:.1f}", sim_steps_s=f"{rate:.0f}", refresh=False)
+
+            episode = play_episode(env, planner, seed, max_steps, on_step)
+            bar.close()
+            episodes.append(episode)
+            if args.save_trajectories is not None:
+                path = args.save_trajectories / f"{args.env_id}-{args.algo}-seed{seed}.npz"
+                save_trajectory(path, args.env_id, episode)
+            if not quiet:
+                print(
+                    f"episode {i + 1}: seed {seed}, return {episode.score:.2f}, "
+                    f"length {episode.length}, {episode.sim_steps} sim steps in "
+                    f"{episode.wall_s:.1f} s",
+                    file=sys.stderr,
+                )
+    finally:
+        model.close()
+        env.close()
+    scores = np.array([e.score for e in episodes])
+    result = {
+        "env": args.env_id,
+        "algo": args.algo,
+        "horizon": config.horizon,
+        "generations": config.generations,
+        "population_size": population_size,
+        "threads": model.threads,
+        "episodes": [e.summary() for e in episodes],
+        "mean": float(scores.mean()),
+        "std": float(scores.std()),
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"{args.env_id} {args.algo} H={config.horizon} NG={config.generations}: "
+            f"return {result['mean']:.2f} +- {result['std']:.2f} over {len(episodes)} episode(s)"
+        )
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from prhea.bench import run_bench
+
+    bar = _progress(args.states, f"bench {args.env_id}", args.json)
+    result = run_bench(
+        args.env_id,
+        threads=args.threads,
+        horizon=args.horizon,
+        generations=args.generations,
+        states=args.states,
+        seed=args.seed,
+        backend=args.backend,
+        progress=lambda: bar.update(1),
+    )
+    bar.close()
+    summary = result.as_dict()
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(
+        f"{result.env_id}: H={result.horizon} NP={result.population_size} "
+        f"threads={result.threads}, {result.states} states x {result.generations} generations\n"
+        f"  planner        {result.planner:10.0f} sim steps/s\n"
+        f"  raw MuJoCo     {result.raw:10.0f} sim steps/s\n"
+        f"  Gymnasium loop {result.gym_loop:10.0f} sim steps/s\n"
+        f"  planner / raw MuJoCo      {summary['planner_vs_raw']:.3f}\n"
+        f"  planner / Gymnasium loop  {summary['planner_vs_gym_loop']:.3f}\n"
+        f"  raw / Gymnasium loop      {summary['raw_vs_gym_loop']:.3f}\n"
+        f"  planner time in simulation {summary['planner_time_in_simulation']:.1%}"
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from prhea.play import ForwardModelMismatch
+    from prhea.sim.mujoco import UnsupportedEnvError
+
+    _quiet_mujoco_warnings()
+    args = build_parser().parse_args(argv)
+    commands = {"play": cmd_play, "bench": cmd_bench}
+    try:
+        return commands[args.command](args)
+    except UnsupportedEnvError as exc:
+        print(f"prhea: error: {exc}", file=sys.stderr)
+        return 2
+    except ForwardModelMismatch as exc:
+        print(f"prhea: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("prhea: interrupted; finished episodes were saved", file=sys.stderr)
+        return 130
+
+
+def _quiet_mujoco_warnings() -> None:
+    """MuJoCo prints model-compiler warnings on stdout; send them to stderr instead."""
+    import mujoco
+
+    mujoco.set_mju_user_warning(lambda message: print(f"MuJoCo: {message}", file=sys.stderr))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

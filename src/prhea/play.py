@@ -1,0 +1,144 @@
+"""Real play: episodes in the Gymnasium env, the ground truth (T = 1).
+
+Each step reads the env's state into the planner's simulator copy, plans one cycle, and steps
+the env with the first action of the best sequence. The env's reward is checked against the
+forward model's prediction for that action: they must agree, or the forward model is wrong.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from prhea.planner import Planner
+
+
+class ForwardModelMismatch(RuntimeError):
+    """The env's reward differs from the planner's prediction for the same action."""
+
+
+@dataclass(frozen=True)
+class Episode:
+    seed: int
+    actions: np.ndarray
+    rewards: np.ndarray
+    sim_steps: int
+    wall_s: float
+
+    @property
+    def score(self) -> float:
+        return float(self.rewards.sum())
+
+    @property
+    def length(self) -> int:
+        return len(self.rewards)
+
+    def summary(self) -> dict:
+        return {
+            "seed": self.seed,
+            "return": self.score,
+            "length": self.length,
+            "sim_steps": self.sim_steps,
+            "wall_s": round(self.wall_s, 3),
+        }
+
+
+StepCallback = Callable[[int, float, int, float], None]
+
+
+def play_episode(
+    env: gym.Env,
+    planner: Planner,
+    seed: int,
+    max_steps: int,
+    on_step: StepCallback | None = None,
+    tolerance: float = 1e-9,
+) -> Episode:
+    """Play one episode from `env.reset(seed=seed)`, planning every step.
+
+    `on_step(step, running_return, sim_steps, sim_steps_per_s)` is called after each step.
+    """
+    env.reset(seed=seed)
+    planner.reset()
+    data = env.unwrapped.data
+    actions, rewards = [], []
+    sim_steps = 0
+    started = time.perf_counter()
+    for step in range(max_steps):
+        plan = planner.plan(planner.model.capture(data))
+        action = plan.actions[0]
+        _, reward, terminated, truncated, _ = env.step(action)
+        if abs(reward - plan.rewards[0]) > tolerance * max(1.0, abs(reward)):
+            raise ForwardModelMismatch(
+                f"step {step}: env reward {reward!r} != predicted {plan.rewards[0]!r}; "
+                "the forward model does not match this env"
+            )
+        planner.advance(1)
+        actions.append(action)
+        rewards.append(float(reward))
+        sim_steps += plan.sim_steps
+        if on_step is not None:
+            elapsed = time.perf_counter() - started
+            on_step(step + 1, float(np.sum(rewards)), sim_steps, sim_steps / max(elapsed, 1e-9))
+        if terminated or truncated:
+            break
+    return Episode(
+        seed=seed,
+        actions=np.array(actions, dtype=np.float64).reshape(-1, planner.model.action_dim),
+        rewards=np.array(rewards, dtype=np.float64),
+        sim_steps=sim_steps,
+        wall_s=time.perf_counter() - started,
+    )
+
+
+def atomic_write_bytes(path: Path, payload: bytes) -> None:
+    """Write `payload` to `path` via a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_trajectory(path: Path, env_id: str, episode: Episode) -> None:
+    """One `.npz` per episode: env_id, seed, actions (T, act_dim), rewards (T)."""
+    buffer = io.BytesIO()
+    np.savez(
+        buffer,
+        env_id=np.array(env_id),
+        seed=np.array(episode.seed, dtype=np.int64),
+        actions=episode.actions,
+        rewards=episode.rewards,
+    )
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def replay_return(path: Path) -> tuple[float, float]:
+    """Replay a saved trajectory in a fresh `gymnasium.make(env_id)`: (replayed, saved) return."""
+    with np.load(path, allow_pickle=False) as f:
+        env_id, seed = str(f["env_id"]), int(f["seed"])
+        actions, rewards = f["actions"], f["rewards"]
+    env = gym.make(env_id)
+    env.reset(seed=seed)
+    total = 0.0
+    for action in actions:
+        _, reward, terminated, truncated, _ = env.step(action)
+        total += float(reward)
+        if terminated:
+            break
+    env.close()
+    return total, float(rewards.sum())

@@ -1,0 +1,520 @@
+"""Forward models: an exact, native, multi-threaded copy of a Gymnasium MuJoCo env.
+
+A forward model takes a captured state of the real env and a batch of N action sequences of H
+env steps (each env step is `frame_skip` MuJoCo steps) and returns, per sequence and step, the
+reward the env's `step()` would give, the terminal flag, and observations where asked.
+
+Three backends share one driver loop (`ForwardModel._run`):
+- `RolloutModel`: tasks whose step reads only qpos/qvel (Hopper, Walker2d, HalfCheetah,
+  Swimmer, InvertedPendulum). One `mujoco.rollout` call on a persistent native thread pool
+  simulates the whole batch; rewards are computed vectorised from the returned states.
+- `ThreadedModel`: tasks that read derived quantities (Ant and Humanoid read `cfrc_ext`, which
+  needs `mj_rnePostConstraint`; InvertedDoublePendulum reads `site_xpos` and
+  `qfrc_constraint`). Python threads call `mj_step`, which releases the GIL, one MjData each.
+- `EnvCopyModel`: any other Gymnasium `MujocoEnv` (custom XML or class): exact but slower; it
+  calls the env's own `step` on per-thread copies of the env, restored with `mj_copyData`.
+
+MuJoCo 4's `mjSTATE_FULLPHYSICS` no longer holds the constraint solver's warm start
+(`qacc_warmstart`), which changes the solver's result in the last digits; a `SimState` carries
+it beside the full physics state, so rollouts match `env.step` to round-off.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+from mujoco import rollout as mj_rollout
+
+from prhea.sim.tasks import PAPER_TASKS, Field, Record, Task, native_task
+
+FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
+CTRL = mujoco.mjtState.mjSTATE_CTRL
+
+
+class UnsupportedEnvError(ValueError):
+    """The env cannot be simulated by prhea; the message lists what is supported."""
+
+
+SUPPORTED = (
+    "supported: " + ", ".join(PAPER_TASKS) + " (native), or any Gymnasium env whose unwrapped "
+    "env is a gymnasium.envs.mujoco.MujocoEnv (exact, slower)"
+)
+
+
+def make_env(env_id: str, **kwargs: Any) -> gym.Env:
+    """`gymnasium.make(env_id)`, with one clear error for ids that prhea cannot plan on."""
+    try:
+        env = gym.make(env_id, **kwargs)
+    except gym.error.Error as exc:
+        raise UnsupportedEnvError(f"unknown environment {env_id!r} ({exc}); {SUPPORTED}") from None
+    if not isinstance(env.unwrapped, MujocoEnv):
+        env.close()
+        raise UnsupportedEnvError(f"{env_id!r} has no MuJoCo state; {SUPPORTED}")
+    return env
+
+
+def default_threads() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+@dataclass(frozen=True)
+class SimState:
+    """A captured state of the real env: the planner starts every sequence from it.
+
+    `physics` is `mj_getState(mjSTATE_FULLPHYSICS)`, `warmstart` is `qacc_warmstart`,
+    `record` holds the task's quantities as the env's MjData has them (the "position before"
+    of the first step and the observation at this state), and `snapshot` is a full MjData copy
+    for the generic path.
+    """
+
+    physics: np.ndarray
+    warmstart: np.ndarray
+    record: Record
+    snapshot: Any = None
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """Simulated outcome of N sequences of H env steps.
+
+    `rewards[i, t]` is the env's reward for step t (0 after the sequence stopped);
+    `lengths[i]` is L, the number of steps simulated up to and including the first terminal
+    one; `terminated[i]` says s_L is terminal (including `diverged[i]`: a non-finite or
+    diverged state, which the planner never picks); `final_obs[i]` is the observation of s_L;
+    `obs[i, t]`, if recorded, the observation after step t.
+    """
+
+    actions: np.ndarray
+    rewards: np.ndarray
+    lengths: np.ndarray
+    terminated: np.ndarray
+    diverged: np.ndarray
+    final_obs: np.ndarray
+    obs: np.ndarray | None = None
+
+    @property
+    def sim_steps(self) -> int:
+        return int(self.lengths.sum())
+
+
+ActionSource = Callable[[int, int, np.ndarray, Record], np.ndarray]
+
+
+class ForwardModel:
+    """Batched, exact simulation of one Gymnasium MuJoCo env (see the module docstring)."""
+
+    def __init__(self, env: gym.Env, task: Task, threads: int | None = None) -> None:
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self.env = env.unwrapped
+        self.task = task
+        self.model = self.env.model
+        self.frame_skip = int(self.env.frame_skip)
+        self.threads = threads or default_threads()
+        self.action_low = np.asarray(self.env.action_space.low, dtype=np.float64)
+        self.action_high = np.asarray(self.env.action_space.high, dtype=np.float64)
+        self.action_dim = self.action_low.size
+        self.obs_dim = int(np.prod(self.env.observation_space.shape))
+        # A step is diverged if MuJoCo reset the simulation inside it (time went back).
+        self._min_advance = float(self.env.dt) - 0.5 * float(self.model.opt.timestep)
+
+    # -- capture -----------------------------------------------------------------------------
+    def fields(self) -> tuple[Field, ...]:
+        return (
+            Field("time", "time"),
+            Field("qpos", "qpos"),
+            Field("qvel", "qvel"),
+            *self.task.fields,
+        )
+
+    def read_record(self, data: Any) -> Record:
+        return {f.name: np.array(f.read(data), dtype=np.float64) for f in self.fields()}
+
+    def capture(self, data: Any) -> SimState:
+        """Capture the real env's MjData (e.g. `env.unwrapped.data`) as a start state."""
+        physics = np.empty(mujoco.mj_stateSize(self.model, FULLPHYSICS))
+        mujoco.mj_getState(self.model, data, physics, FULLPHYSICS)
+        return SimState(physics, np.array(data.qacc_warmstart), self.read_record(data))
+
+    def observation(self, state: SimState) -> np.ndarray:
+        return self.task.observation(state.record)
+
+    # -- simulation --------------------------------------------------------------------------
+    def simulate(self, start: SimState, actions: np.ndarray, record_obs: bool = False) -> Rollout:
+        """Roll out open-loop action sequences `actions` (N, H, action_dim) from `start`."""
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.ndim != 3 or actions.shape[2] != self.action_dim:
+            raise ValueError(
+                f"actions must have shape (N, H, {self.action_dim}), got {actions.shape}"
+            )
+        if not np.all(np.isfinite(actions)):
+            raise ValueError("actions contain NaN or infinite values")
+        n, horizon, _ = actions.shape
+
+        def source(t: int, k: int, alive: np.ndarray, last: Record) -> np.ndarray:
+            return actions[alive, t : t + k]
+
+        return self._run(
+            start, n, horizon, source, self._chunk(horizon), record_obs, self._advance_batch
+        )
+
+    def simulate_policy(
+        self,
+        start: SimState,
+        policy: Callable[[np.ndarray], np.ndarray],
+        population: int,
+        horizon: int,
+        record_obs: bool = False,
+    ) -> Rollout:
+        """Closed-loop rollouts: at every step `policy(obs (n, obs_dim)) -> actions (n, A)`."""
+
+        def source(t: int, k: int, alive: np.ndarray, last: Record) -> np.ndarray:
+            obs = self.task.observation({key: v[alive] for key, v in last.items()})
+            actions = np.asarray(policy(obs), dtype=np.float64)
+            if not np.all(np.isfinite(actions)):
+                raise ValueError("policy returned NaN or infinite actions")
+            return actions[:, None, :]
+
+        return self._run(start, population, horizon, source, 1, record_obs, self._advance)
+
+    def _chunk(self, horizon: int) -> int:
+        """Env steps per backend call between termination checks of open-loop sequences."""
+        return horizon
+
+    def _run(
+        self,
+        start: SimState,
+        n: int,
+        horizon: int,
+        source: ActionSource,
+        chunk: int,
+        record_obs: bool,
+        advance: Callable[[Any, np.ndarray], tuple[Any, Record]],
+    ) -> Rollout:
+        if n < 1 or horizon < 1:
+            raise ValueError(f"need at least one sequence of one step, got N={n}, H={horizon}")
+        task = self.task
+        actions = np.zeros((n, horizon, self.action_dim))
+        rewards = np.zeros((n, horizon))
+        lengths = np.zeros(n, dtype=np.int64)
+        stopped = np.zeros(n, dtype=bool)
+        diverged = np.zeros(n, dtype=bool)
+        obs = np.zeros((n, horizon, self.obs_dim)) if record_obs else None
+        last = {key: np.repeat(v[None], n, axis=0) for key, v in start.record.items()}
+        before = task.position(last)
+        states = self._initial_states(start, n)
+        alive = np.arange(n)
+        t = 0
+        while t < horizon and alive.size:
+            k = min(chunk, horizon - t)
+            a = source(t, k, alive, last)
+            actions[alive, t : t + k] = a
+            new_states, rec = advance(self._take(states, alive), a)
+            self._put(states, alive, new_states)
+
+            position = task.position(rec)
+            prev_position = np.concatenate((before[alive][:, None], position[:, :-1]), axis=1)
+            r = task.reward(rec, prev_position, a)
+            prev_time = np.concatenate((last["time"][alive][:, None], rec["time"][:, :-1]), axis=1)
+            bad = (rec["time"] - prev_time < self._min_advance) | ~self._finite(rec, r)
+            end = task.terminated(rec) | bad
+
+            stop = end.any(axis=1)
+            steps = np.where(stop, end.argmax(axis=1) + 1, k)
+            valid = np.arange(k)[None, :] < steps[:, None]
+            rewards[alive, t : t + k] = np.where(valid, r, 0.0)
+            if obs is not None:
+                obs[alive, t : t + k] = np.where(valid[..., None], task.observation(rec), 0.0)
+            rows, last_step = np.arange(alive.size), steps - 1
+            for key in last:
+                last[key][alive] = rec[key][rows, last_step]
+            before[alive] = position[rows, last_step]
+            lengths[alive] += steps
+            stopped[alive] = stop
+            diverged[alive] = bad[rows, last_step]
+            alive = alive[~stop]
+            t += k
+
+        return Rollout(
+            actions=actions,
+            rewards=rewards,
+            lengths=lengths,
+            terminated=stopped,
+            diverged=diverged,
+            final_obs=task.observation(last),
+            obs=obs,
+        )
+
+    def _finite(self, rec: Record, rewards: np.ndarray) -> np.ndarray:
+        finite = np.isfinite(rewards)
+        for key in ("qpos", "qvel"):
+            finite &= np.all(np.isfinite(rec[key]), axis=-1)
+        return finite
+
+    # -- backend -----------------------------------------------------------------------------
+    def _initial_states(self, start: SimState, n: int) -> Any:
+        return (
+            np.repeat(start.physics[None], n, axis=0),
+            np.repeat(start.warmstart[None], n, axis=0),
+        )
+
+    @staticmethod
+    def _take(states: Any, idx: np.ndarray) -> Any:
+        return tuple(s[idx] for s in states)
+
+    @staticmethod
+    def _put(states: Any, idx: np.ndarray, values: Any) -> None:
+        for s, v in zip(states, values, strict=True):
+            s[idx] = v
+
+    def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
+        """Simulate k env steps of m sequences: new states and the record after each step."""
+        raise NotImplementedError
+
+    def _advance_batch(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
+        """`_advance` for open-loop batches; a backend may run whole horizons natively here."""
+        return self._advance(states, actions)
+
+    def _empty_record(self, m: int, k: int) -> Record:
+        # Zeros, not garbage: steps after an early stop are never read, but must be finite.
+        probe = self.read_record(self._probe_data)
+        return {key: np.zeros((m, k, *v.shape)) for key, v in probe.items()}
+
+    def close(self) -> None:
+        """Stop the thread pool."""
+
+
+class ThreadedModel(ForwardModel):
+    """Python threads calling `mj_step` (GIL released), for tasks reading derived quantities."""
+
+    def __init__(self, env: gym.Env, task: Task, threads: int | None = None) -> None:
+        super().__init__(env, task, threads)
+        self._datas = [mujoco.MjData(self.model) for _ in range(self.threads)]
+        self._probe_data = self._datas[0]
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._fields = self.fields()
+
+    def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
+        physics, warmstart = states
+        m, k, _ = actions.shape
+        rec = self._empty_record(m, k)
+        new_physics, new_warmstart = np.empty_like(physics), np.empty_like(warmstart)
+        model, fs, rne = self.model, self.frame_skip, self.task.needs_rne_post
+        outputs = [(f, rec[f.name]) for f in self._fields]
+        terminated = self.task.terminated
+
+        # Sequences are handed out one at a time: early stops make their costs uneven.
+        next_sequence = itertools.count().__next__
+
+        def work(worker: int) -> None:
+            d = self._datas[worker]
+            while (i := next_sequence()) < m:
+                mujoco.mj_setState(model, d, physics[i], FULLPHYSICS)
+                d.qacc_warmstart[:] = warmstart[i]
+                for t in range(k):
+                    d.ctrl[:] = actions[i, t]
+                    mujoco.mj_step(model, d, fs)
+                    if rne:
+                        mujoco.mj_rnePostConstraint(model, d)
+                    for field, out in outputs:
+                        out[i, t] = field.read(d)
+                    # Stop a sequence at its first terminal step; `_run` finds the same step.
+                    if terminated({f.name: out[i, t] for f, out in outputs}):
+                        break
+                mujoco.mj_getState(model, d, new_physics[i], FULLPHYSICS)
+                new_warmstart[i] = d.qacc_warmstart
+
+        _run_workers(self._pool, work, self.threads)
+        return (new_physics, new_warmstart), rec
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+
+
+class RolloutModel(ThreadedModel):
+    """Whole-batch `mujoco.rollout` on a persistent native pool, for qpos/qvel-only tasks.
+
+    Closed-loop rollouts, which need the state after every step, use the threaded stepper.
+    """
+
+    def __init__(self, env: gym.Env, task: Task, threads: int | None = None) -> None:
+        super().__init__(env, task, threads)
+        m = self.model
+        self._nstate = mujoco.mj_stateSize(m, FULLPHYSICS)
+        self._qpos = slice(1, 1 + m.nq)
+        self._qvel = slice(1 + m.nq, 1 + m.nq + m.nv)
+        # nthread=0 runs on the calling thread; one MjData per thread either way.
+        self._rollout = mj_rollout.Rollout(nthread=self.threads if self.threads > 1 else 0)
+
+    def _chunk(self, horizon: int) -> int:
+        # One native call per batch: mujoco.rollout returns no solver warm start, and
+        # restarting a chunk cold costs more solver iterations than the steps that a
+        # terminated sequence simulates past its end (measured in docs/benchmarks.md).
+        return horizon
+
+    def _advance_batch(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
+        physics, warmstart = states
+        m, k, _ = actions.shape
+        fs = self.frame_skip
+        control = np.ascontiguousarray(np.repeat(actions, fs, axis=1))
+        out = np.empty((m, k * fs, self._nstate))
+        sensordata = np.empty((m, k * fs, self.model.nsensordata))
+        self._rollout.rollout(
+            [self.model] * m,
+            self._datas,
+            np.ascontiguousarray(physics),
+            control,
+            control_spec=CTRL.value,
+            skip_checks=True,
+            nstep=k * fs,
+            initial_warmstart=np.ascontiguousarray(warmstart),
+            state=out,
+            sensordata=sensordata,
+        )
+        ends = out[:, fs - 1 :: fs]
+        rec = {"time": ends[..., 0], "qpos": ends[..., self._qpos], "qvel": ends[..., self._qvel]}
+        # Whole horizons run in one call (`_chunk`): no later call continues from these
+        # states, so their unknown warm start is marked as such.
+        return (ends[:, -1].copy(), np.full_like(warmstart, np.nan)), rec
+
+    def close(self) -> None:
+        super().close()
+        self._rollout.close()
+
+
+class _GenericTask(Task):
+    """The env's own `step` computes everything; its outputs are the record."""
+
+    def position(self, rec: Record) -> np.ndarray:
+        return np.zeros((*rec["time"].shape, 1))
+
+    def reward(self, rec: Record, before: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        return rec["reward"]
+
+    def terminated(self, rec: Record) -> np.ndarray:
+        return rec["terminated"] > 0.5
+
+    def observation(self, rec: Record) -> np.ndarray:
+        return rec["obs"]
+
+
+class EnvCopyModel(ForwardModel):
+    """Exact path for any `MujocoEnv`: its own `step` on per-thread deep copies of the env."""
+
+    def __init__(self, env: gym.Env, threads: int | None = None) -> None:
+        super().__init__(env, _GenericTask(env.unwrapped), threads)
+        self._envs = [copy.deepcopy(self.env) for _ in range(self.threads)]
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+
+    def capture(self, data: Any) -> SimState:
+        base = super().capture(data)
+        record = {
+            "time": np.array(data.time),
+            "qpos": np.array(data.qpos),
+            "qvel": np.array(data.qvel),
+            "obs": self._observe(data),
+            "reward": np.array(0.0),
+            "terminated": np.array(0.0),
+        }
+        return SimState(base.physics, base.warmstart, record, copy.copy(data))
+
+    def _observe(self, data: Any) -> np.ndarray:
+        probe = self._envs[0]
+        mujoco.mj_copyData(probe.data, probe.model, data)
+        return np.asarray(probe._get_obs(), dtype=np.float64).ravel()
+
+    def _initial_states(self, start: SimState, n: int) -> Any:
+        snapshots = np.empty(n, dtype=object)
+        for i in range(n):
+            snapshots[i] = start.snapshot
+        return snapshots
+
+    @staticmethod
+    def _take(states: Any, idx: np.ndarray) -> Any:
+        return states[idx]
+
+    @staticmethod
+    def _put(states: Any, idx: np.ndarray, values: Any) -> None:
+        states[idx] = values
+
+    def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
+        m, k, _ = actions.shape
+        rec = {
+            "time": np.empty((m, k)),
+            "qpos": np.empty((m, k, self.model.nq)),
+            "qvel": np.empty((m, k, self.model.nv)),
+            "obs": np.empty((m, k, self.obs_dim)),
+            "reward": np.empty((m, k)),
+            "terminated": np.empty((m, k)),
+        }
+        new_states = np.empty(m, dtype=object)
+
+        next_sequence = itertools.count().__next__
+
+        def work(worker: int) -> None:
+            env = self._envs[worker]
+            while (i := next_sequence()) < m:
+                mujoco.mj_copyData(env.data, env.model, states[i])
+                for t in range(k):
+                    observation, reward, terminated, _, _ = env.step(actions[i, t])
+                    rec["obs"][i, t] = np.asarray(observation).ravel()
+                    rec["reward"][i, t] = reward
+                    rec["terminated"][i, t] = terminated
+                    rec["time"][i, t] = env.data.time
+                    rec["qpos"][i, t] = env.data.qpos
+                    rec["qvel"][i, t] = env.data.qvel
+                new_states[i] = copy.copy(env.data)
+
+        _run_workers(self._pool, work, self.threads)
+        return new_states, rec
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+
+
+def _run_workers(pool: ThreadPoolExecutor | None, work: Callable[[int], None], n: int) -> None:
+    if pool is None:
+        work(0)
+    else:
+        for future in [pool.submit(work, w) for w in range(n)]:
+            future.result()
+
+
+BACKENDS = ("auto", "rollout", "threads", "env-copy")
+
+
+def make_forward_model(
+    env: gym.Env, threads: int | None = None, backend: str = "auto"
+) -> ForwardModel:
+    """The forward model for `env`: by default the fastest exact one.
+
+    `backend` forces one: "rollout" (qpos/qvel-only tasks), "threads" (any of the 8 paper
+    tasks) or "env-copy" (any MujocoEnv).
+    """
+    unwrapped = getattr(env, "unwrapped", env)
+    if not isinstance(unwrapped, MujocoEnv):
+        raise UnsupportedEnvError(f"{type(unwrapped).__name__} has no MuJoCo state; {SUPPORTED}")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
+    task = native_task(unwrapped)
+    if backend == "env-copy" or task is None:
+        if backend not in ("auto", "env-copy"):
+            raise UnsupportedEnvError(f"backend {backend!r} needs a native task; {SUPPORTED}")
+        return EnvCopyModel(env, threads)
+    state_only = not (task.fields or task.needs_rne_post)
+    if backend == "rollout" and not state_only:
+        raise ValueError(f"backend 'rollout' cannot compute {type(task).__name__}'s rewards")
+    if backend == "threads" or not state_only:
+        return ThreadedModel(env, task, threads)
+    return RolloutModel(env, task, threads)
