@@ -217,8 +217,8 @@ def cmd_play(args: argparse.Namespace) -> int:
             bar = _progress(max_steps, f"episode {i + 1}/{args.episodes} seed {seed}", quiet)
 
             def on_step(step: int, score: float, sim_steps: int, rate: float, bar=bar) -> None:
-                bar.update(1)
                 bar.set_postfix(ret=f"{score:.1f}", sim_steps_s=f"{rate:.0f}", refresh=False)
+                bar.update(1)
 
             episode = play_episode(env, planner, seed, max_steps, on_step)
             bar.close()

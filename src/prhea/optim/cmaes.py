@@ -185,10 +185,12 @@ class PyCMA:
 
     def ask(self, injected: np.ndarray | None = None) -> np.ndarray:
         if injected is not None:
-            injected = self.box.to_unit(np.atleast_2d(np.asarray(injected, dtype=np.float64)))
-            self.es.inject(list(injected), force=True)
-        unit = np.array(self.es.ask())
-        return self.box.from_unit(unit)
+            injected = np.atleast_2d(np.asarray(injected, dtype=np.float64))
+            self.es.inject(list(self.box.to_unit(injected)), force=True)
+        x = self.box.from_unit(np.array(self.es.ask()))
+        if injected is not None:
+            x[: len(injected)] = injected  # undo the unit map's round-off
+        return x
 
     def tell(self, solutions: np.ndarray, fitness: np.ndarray) -> None:
         fitness = np.where(np.isnan(fitness), -np.inf, np.asarray(fitness, dtype=np.float64))

@@ -1,0 +1,67 @@
+"""Bad input gets one clear line and exit status 2, never a traceback."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from prhea.sim.mujoco import UnsupportedEnvError, make_env, make_forward_model
+
+
+def run_cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "prhea.cli", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["play", "NoSuchEnv-v5"], "unknown environment"),
+        (["play", "CartPole-v1"], "no MuJoCo state"),
+        (["play", "Hopper-v5", "--horizon", "0"], "--horizon"),
+        (["play", "Hopper-v5", "--episodes", "-1"], "--episodes"),
+        (["play", "Hopper-v5", "--generations", "abc"], "--generations"),
+        (["bench", "NoSuchEnv-v5"], "unknown environment"),
+        (["fly"], "invalid choice"),
+    ],
+)
+def test_cli_bad_input_is_one_line_and_exit_2(args, needle):
+    result = run_cli(*args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert needle in lines[0]
+    assert "Traceback" not in result.stderr
+    assert result.stdout == ""
+
+
+def test_unknown_env_error_lists_what_is_supported():
+    with pytest.raises(UnsupportedEnvError, match="Hopper-v5.*MujocoEnv"):
+        make_env("Nope-v0")
+
+
+def test_nan_actions_are_rejected_by_the_forward_model():
+    env = make_env("Hopper-v5")
+    env.reset(seed=0)
+    model = make_forward_model(env, threads=1)
+    actions = np.zeros((2, 5, 3))
+    actions[1, 3, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        model.simulate(model.capture(env.unwrapped.data), actions)
+
+
+def test_wrong_action_shape_is_rejected():
+    env = make_env("Hopper-v5")
+    env.reset(seed=0)
+    model = make_forward_model(env, threads=1)
+    with pytest.raises(ValueError, match="shape"):
+        model.simulate(model.capture(env.unwrapped.data), np.zeros((2, 5, 4)))
+
+
+def test_non_mujoco_env_is_rejected_by_the_forward_model():
+    import gymnasium as gym
+
+    with pytest.raises(UnsupportedEnvError, match="no MuJoCo state"):
+        make_forward_model(gym.make("CartPole-v1"))

@@ -1,0 +1,88 @@
+"""CMA-ES: the paper's settings, verbatim injection, own generator, and that it optimises."""
+
+import numpy as np
+import pytest
+
+from prhea.optim.cmaes import CMAES, PyCMA, paper_population_size
+
+
+def test_paper_population_sizes():
+    assert paper_population_size(60) == 16  # Hopper, H = 20
+    assert paper_population_size(340) == 21  # Humanoid, H = 20
+
+
+@pytest.mark.parametrize("cls", [CMAES, PyCMA])
+def test_settings_and_bounds(cls):
+    low, high = -np.ones(12), 2 * np.ones(12)
+    es = cls(low, high, np.random.default_rng(0))
+    assert es.population_size == paper_population_size(12)
+    x = es.ask()
+    assert x.shape == (es.population_size, 12)
+    assert np.all(x >= low) and np.all(x <= high)
+    # mean at the middle of the box, sigma0 = 0.3 x range: the sample spread says so
+    samples = np.concatenate([cls(low, high, np.random.default_rng(s)).ask() for s in range(40)])
+    assert abs(samples.mean() - 0.5) < 0.05
+    inner = samples[(samples > low[0]) & (samples < high[0])]
+    # N(0.5, 0.9^2) truncated to [-1, 2] (+-1.667 sigma) has std 0.717
+    assert 0.69 < inner.std() < 0.745
+
+
+@pytest.mark.parametrize("cls", [CMAES, PyCMA])
+def test_injected_solutions_are_verbatim(cls):
+    es = cls(-np.ones(6), np.ones(6), np.random.default_rng(0))
+    injected = np.array([[0.9, -0.9, 0.5, 0.1, -0.2, 1.0]])
+    x = es.ask(injected)
+    np.testing.assert_array_equal(x[0], injected[0])
+
+
+@pytest.mark.parametrize("cls", [CMAES, PyCMA])
+def test_randomness_comes_from_the_generator_only(cls):
+    np.random.seed(123)
+    before = np.random.get_state()[1].copy()
+    a = cls(-np.ones(5), np.ones(5), np.random.default_rng(9)).ask()
+    b = cls(-np.ones(5), np.ones(5), np.random.default_rng(9)).ask()
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(np.random.get_state()[1], before)
+
+
+@pytest.mark.parametrize("cls", [CMAES, PyCMA])
+def test_maximises_a_shifted_sphere(cls):
+    dim = 20
+    target = np.linspace(-0.5, 0.5, dim)
+    es = cls(-np.ones(dim), np.ones(dim), np.random.default_rng(0))
+    best = -np.inf
+    for _ in range(150):
+        x = es.ask()
+        f = -np.sum((x - target) ** 2, axis=1)
+        es.tell(x, f)
+        best = max(best, f.max())
+    assert best > -1e-3
+
+
+def test_own_cmaes_keeps_up_with_pycma_in_a_planner_budget():
+    # 20 generations, as in a planning cycle, on an ill-conditioned ellipsoid.
+    dim = 60
+    scales = 10 ** np.linspace(0, 2, dim)
+
+    def run(cls, seed):
+        es = cls(-np.ones(dim), np.ones(dim), np.random.default_rng(seed))
+        best = -np.inf
+        for _ in range(20):
+            x = es.ask()
+            f = -np.sum(scales * (x - 0.3) ** 2, axis=1)
+            es.tell(x, f)
+            best = max(best, f.max())
+        return best
+
+    ours = np.median([run(CMAES, s) for s in range(8)])
+    theirs = np.median([run(PyCMA, s) for s in range(8)])
+    assert ours >= 1.1 * theirs  # fitness is negative: ours is at most 10% worse
+
+
+def test_nan_fitness_counts_as_worst():
+    es = CMAES(-np.ones(4), np.ones(4), np.random.default_rng(0))
+    x = es.ask()
+    f = -np.sum(x**2, axis=1)
+    f[0] = np.nan
+    es.tell(x, f)
+    assert np.all(np.isfinite(es.mean))

@@ -1,0 +1,113 @@
+"""RHEA cycles: determinism, warm start, fitness, and that planning beats random actions."""
+
+import numpy as np
+
+from prhea.config import PlannerConfig
+from prhea.planner import Planner
+from prhea.play import play_episode
+from prhea.sim.mujoco import SimState, make_env, make_forward_model
+
+
+def hopper(threads=2):
+    env = make_env("Hopper-v5")
+    return env, make_forward_model(env, threads)
+
+
+def test_same_seed_same_actions_and_different_seed_different_actions():
+    env, model = hopper()
+    config = PlannerConfig(horizon=8, generations=3)
+    runs = []
+    for seed in (7, 7, 8):
+        episode = play_episode(env, Planner(model, config, np.random.default_rng(seed)), 0, 15)
+        runs.append(episode.actions)
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert not np.array_equal(runs[0], runs[2])
+
+
+def test_thread_count_does_not_change_the_plan():
+    plans = []
+    for threads in (1, 2):
+        env, model = hopper(threads)
+        env.reset(seed=0)
+        planner = Planner(model, PlannerConfig(horizon=10, generations=3), np.random.default_rng(1))
+        plans.append(planner.plan(model.capture(env.unwrapped.data)).actions)
+    np.testing.assert_array_equal(plans[0], plans[1])
+
+
+def test_planner_beats_random_actions_on_a_short_hopper_episode():
+    env, model = hopper()
+    steps = 40
+    planner = Planner(model, PlannerConfig(horizon=10, generations=4), np.random.default_rng(0))
+    planned = play_episode(env, planner, seed=0, max_steps=steps).score
+    rng = np.random.default_rng(0)
+    random_scores = []
+    for seed in range(5):
+        env.reset(seed=seed)
+        score = 0.0
+        for _ in range(steps):
+            _, reward, terminated, _, _ = env.step(rng.uniform(-1, 1, 3))
+            score += reward
+            if terminated:
+                break
+        random_scores.append(score)
+    assert planned > max(random_scores) + 5
+
+
+def test_result_is_the_best_of_all_generations_and_reports_its_returns():
+    env, model = hopper()
+    env.reset(seed=0)
+    config = PlannerConfig(horizon=10, generations=4)
+    planner = Planner(model, config, np.random.default_rng(0))
+    state = model.capture(env.unwrapped.data)
+    result = planner.plan(state)
+    # Re-simulating the returned sequence reproduces its rewards and fitness.
+    check = model.simulate(state, result.actions[None])
+    np.testing.assert_array_equal(check.rewards[0], result.rewards)
+    discount = config.gamma ** np.arange(config.horizon)
+    assert np.isclose(result.fitness, config.reward_scale * result.rewards @ discount)
+    assert result.length == check.lengths[0]
+    # R_t = c r_t + gamma R_{t+1}, and R_0 is the fitness (no value term in RHEA).
+    assert np.isclose(result.returns[0], result.fitness)
+    np.testing.assert_allclose(
+        result.returns[:-1],
+        config.reward_scale * result.rewards[: result.length - 1]
+        + config.gamma * result.returns[1:],
+    )
+    assert result.sim_steps <= planner.population_size * config.horizon * config.generations
+    assert result.sim_steps > 0
+
+
+def test_warm_start_is_the_shifted_best_verbatim():
+    env, model = hopper()
+    env.reset(seed=0)
+    planner = Planner(model, PlannerConfig(horizon=6, generations=2), np.random.default_rng(0))
+    first = planner.plan(model.capture(env.unwrapped.data))
+    planner.advance(2)
+    seen = []
+    original = model.simulate
+
+    def spy(state, actions, record_obs=False):
+        seen.append(actions.copy())
+        return original(state, actions, record_obs)
+
+    model.simulate = spy
+    planner.plan(model.capture(env.unwrapped.data))
+    individual0 = seen[0][0]
+    np.testing.assert_array_equal(individual0[:4], first.actions[2:])
+    np.testing.assert_array_equal(individual0[4:], np.zeros((2, 3)))  # middle of the box
+
+
+def test_diverged_state_is_terminal_and_never_picked():
+    env, model = hopper()
+    env.reset(seed=0)
+    good = model.capture(env.unwrapped.data)
+    physics = good.physics.copy()
+    nq = model.model.nq
+    physics[1 + nq : 1 + nq + model.model.nv] = 1e12  # MuJoCo resets such a state
+    bad = SimState(physics, good.warmstart, good.record)
+    rollout = model.simulate(bad, np.zeros((3, 5, 3)))
+    assert rollout.diverged.all() and rollout.terminated.all()
+    assert (rollout.lengths == 1).all()
+    planner = Planner(model, PlannerConfig(horizon=5, generations=2), np.random.default_rng(0))
+    fitness, _ = planner._fitness(rollout)
+    assert np.all(fitness == -np.inf)

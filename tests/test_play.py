@@ -1,0 +1,71 @@
+"""`prhea play`: JSON output, saved trajectories that replay exactly, determinism, all 8 tasks."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from prhea.config import PlannerConfig
+from prhea.planner import Planner
+from prhea.play import play_episode, replay_return
+from prhea.sim.mujoco import make_env, make_forward_model
+
+
+def run_cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "prhea.cli", *args], capture_output=True, text=True, timeout=600
+    )
+
+
+def test_json_and_saved_trajectories_replay_exactly(env_id, tmp_path):
+    result = run_cli(
+        "play", env_id, "--horizon", "5", "--generations", "2", "--max-steps", "25",
+        "--episodes", "2", "--seed", "4", "--json", "--save-trajectories", str(tmp_path),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)  # stdout holds one JSON object and nothing else
+    assert report["env"] == env_id and report["algo"] == "rhea"
+    assert (report["horizon"], report["generations"]) == (5, 2)
+    assert [e["seed"] for e in report["episodes"]] == [4, 5]
+    scores = [e["return"] for e in report["episodes"]]
+    assert np.isclose(report["mean"], np.mean(scores)) and np.isclose(report["std"], np.std(scores))
+    files = sorted(tmp_path.glob("*.npz"))
+    assert len(files) == 2
+    for episode, path in zip(report["episodes"], files, strict=True):
+        with np.load(path, allow_pickle=False) as f:
+            assert str(f["env_id"]) == env_id and int(f["seed"]) == episode["seed"]
+            assert f["actions"].shape == (episode["length"], make_env(env_id).action_space.shape[0])
+            assert f["rewards"].shape == (episode["length"],)
+        replayed, saved = replay_return(path)
+        assert abs(replayed - episode["return"]) <= 1e-6
+        assert abs(saved - episode["return"]) <= 1e-6
+
+
+def test_same_seed_same_actions(env_id):
+    env = make_env(env_id)
+    model = make_forward_model(env, threads=2)
+    config = PlannerConfig(horizon=4, generations=2)
+    first, second = (
+        play_episode(env, Planner(model, config, np.random.default_rng(3)), 3, 6).actions
+        for _ in range(2)
+    )
+    np.testing.assert_array_equal(first, second)
+
+
+def test_human_output_has_a_summary_and_a_progress_bar():
+    result = run_cli(
+        "play", "InvertedPendulum-v5", "--horizon", "5", "--generations", "2", "--max-steps", "10"
+    )
+    assert result.returncode == 0, result.stderr
+    assert "InvertedPendulum-v5 rhea H=5 NG=2: return" in result.stdout
+    assert "sim_steps_s" in result.stderr  # the tqdm bar's sim-steps/s field
+
+
+@pytest.mark.parametrize("command", ["play", "bench"])
+def test_help_explains_every_option(command):
+    result = run_cli(command, "--help")
+    assert result.returncode == 0
+    for option in ("--horizon", "--generations", "--threads", "--seed", "--json"):
+        assert option in result.stdout
