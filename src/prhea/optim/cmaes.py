@@ -177,6 +177,10 @@ class PyCMA:
             "CMA_mu": self.population_size // 2,
             "seed": np.nan,
             "randn": lambda *shape: rng.standard_normal(shape),
+            # plain CSA step-size control and no mirrored samples, as in the paper's CMA-ES
+            # (pycma picks TPA and mirrors for large D; mirrors do not survive clipping)
+            "CMA_mirrors": 0,
+            "AdaptSigma": cma.sigma_adaptation.CMAAdaptSigmaCSA,
             "verbose": -9,
             "verb_log": 0,
             "verb_disp": 0,
