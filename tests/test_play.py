@@ -56,7 +56,9 @@ def test_same_seed_same_actions(env_id):
 
 def test_human_output_has_a_summary_and_a_progress_bar():
     # long enough (about a second) for the bar to refresh at least once
-    result = run_cli("play", "Hopper-v5", "--horizon", "10", "--generations", "5", "--max-steps", "30")
+    result = run_cli(
+        "play", "Hopper-v5", "--horizon", "10", "--generations", "5", "--max-steps", "30"
+    )
     assert result.returncode == 0, result.stderr
     assert "Hopper-v5 rhea H=10 NG=5: return" in result.stdout
     assert "sim_steps_s" in result.stderr  # the tqdm bar's sim-steps/s field

@@ -1,7 +1,7 @@
 """Throughput of the planner against raw MuJoCo and the original's Gymnasium loop.
 
-All three are measured in one run, on the states of a real RHEA episode, in simulator steps per second
-(one simulator step is one env step, `frame_skip` MuJoCo steps):
+All three are measured in one run, on the states of a real RHEA episode, in simulator steps
+per second (one simulator step is one env step, `frame_skip` MuJoCo steps):
 - planner: full RHEA cycles (CMA-ES, forward model, rewards, fitness);
 - raw MuJoCo: `mujoco.rollout` of the same number of NP x H sequences with the same threads,
   no rewards, no optimiser: the ceiling;

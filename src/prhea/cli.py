@@ -132,12 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     play.add_argument(
         "--algo", choices=["rhea"], default="rhea", help="planning algorithm (rhea: no priors)"
     )
-    play.add_argument(
-        "--episodes", type=_at_least(1), default=1, help="number of episodes to play"
-    )
-    play.add_argument(
-        "--seed", type=_at_least(0), default=0, help="episode i resets with seed + i"
-    )
+    play.add_argument("--episodes", type=_at_least(1), default=1, help="number of episodes to play")
+    play.add_argument("--seed", type=_at_least(0), default=0, help="episode i resets with seed + i")
     play.add_argument(
         "--max-steps",
         type=_at_least(1),
@@ -198,8 +194,8 @@ def _progress(total: int | None, desc: str, disable: bool):
 
 
 def cmd_play(args: argparse.Namespace) -> int:
-    from prhea.play import play_episode, save_trajectory
     from prhea.planner import Planner
+    from prhea.play import play_episode, save_trajectory
     from prhea.sim.mujoco import make_env, make_forward_model
 
     config = _planner_config(args)
@@ -292,7 +288,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from prhea.play import ForwardModelMismatch
+    from prhea.play import ForwardModelMismatchError
     from prhea.sim.mujoco import UnsupportedEnvError
 
     _quiet_mujoco_warnings()
@@ -303,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     except UnsupportedEnvError as exc:
         print(f"prhea: error: {exc}", file=sys.stderr)
         return 2
-    except ForwardModelMismatch as exc:
+    except ForwardModelMismatchError as exc:
         print(f"prhea: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

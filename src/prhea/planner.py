@@ -93,7 +93,9 @@ class Planner:
         if self._best is None:
             return
         action_dim = self.model.action_dim
-        shifted = np.tile((self.model.action_low + self.model.action_high) / 2, (self.config.horizon, 1))
+        shifted = np.tile(
+            (self.model.action_low + self.model.action_high) / 2, (self.config.horizon, 1)
+        )
         keep = max(0, self.config.horizon - steps)
         shifted[:keep] = self._best.reshape(self.config.horizon, action_dim)[steps:]
         self._warm_start = shifted.reshape(-1)

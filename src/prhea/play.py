@@ -21,7 +21,7 @@ import numpy as np
 from prhea.planner import Planner
 
 
-class ForwardModelMismatch(RuntimeError):
+class ForwardModelMismatchError(RuntimeError):
     """The env's reward differs from the planner's prediction for the same action."""
 
 
@@ -77,7 +77,7 @@ def play_episode(
         action = plan.actions[0]
         _, reward, terminated, truncated, _ = env.step(action)
         if abs(reward - plan.rewards[0]) > tolerance * max(1.0, abs(reward)):
-            raise ForwardModelMismatch(
+            raise ForwardModelMismatchError(
                 f"step {step}: env reward {reward!r} != predicted {plan.rewards[0]!r}; "
                 "the forward model does not match this env"
             )
