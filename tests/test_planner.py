@@ -111,3 +111,35 @@ def test_diverged_state_is_terminal_and_never_picked():
     planner = Planner(model, PlannerConfig(horizon=5, generations=2), np.random.default_rng(0))
     fitness, _ = planner._fitness(rollout)
     assert np.all(fitness == -np.inf)
+
+
+class ConstantPrior:
+    """A stand-in prior: a fixed policy for generation 1 and V(s) = 2 for every state."""
+
+    def __init__(self, action):
+        self.action = action
+
+    def first_generation(self, model, state, population, horizon):
+        return model.simulate_policy(
+            state, lambda obs: np.tile(self.action, (len(obs), 1)), population, horizon
+        )
+
+    def value(self, obs):
+        return np.full(len(obs), 2.0)
+
+
+def test_prior_hook_seeds_generation_one_and_adds_the_value_term():
+    env, model = hopper()
+    env.reset(seed=0)
+    config = PlannerConfig(horizon=5, generations=1)
+    action = np.array([0.1, -0.2, 0.3])
+    planner = Planner(model, config, np.random.default_rng(0), prior=ConstantPrior(action))
+    state = model.capture(env.unwrapped.data)
+    result = planner.plan(state)
+    np.testing.assert_array_equal(result.actions, np.tile(action, (5, 1)))
+    discount = config.gamma ** np.arange(5)
+    expected = config.reward_scale * result.rewards @ discount
+    if not result.terminated:  # a time limit is not terminal: bootstrap with V
+        expected += config.gamma**result.length * 2.0
+    assert np.isclose(result.fitness, expected)
+    assert np.isclose(result.returns[0], result.fitness)

@@ -285,11 +285,6 @@ class ForwardModel:
         """`_advance` for open-loop batches; a backend may run whole horizons natively here."""
         return self._advance(states, actions)
 
-    def _empty_record(self, m: int, k: int) -> Record:
-        # Zeros, not garbage: steps after an early stop are never read, but must be finite.
-        probe = self.read_record(self._probe_data)
-        return {key: np.zeros((m, k, *v.shape)) for key, v in probe.items()}
-
     def close(self) -> None:
         """Stop the thread pool."""
 
@@ -300,9 +295,13 @@ class ThreadedModel(ForwardModel):
     def __init__(self, env: gym.Env, task: Task, threads: int | None = None) -> None:
         super().__init__(env, task, threads)
         self._datas = [mujoco.MjData(self.model) for _ in range(self.threads)]
-        self._probe_data = self._datas[0]
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self._fields = self.fields()
+
+    def _empty_record(self, m: int, k: int) -> Record:
+        # Zeros, not garbage: steps after an early stop are never read, but must be finite.
+        probe = self.read_record(self._datas[0])
+        return {key: np.zeros((m, k, *v.shape)) for key, v in probe.items()}
 
     def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
         physics, warmstart = states
