@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from prhea.sim.mujoco import EnvCopyModel, make_env, make_forward_model
+from prhea.sim.mujoco import EnvCopyModel, NativeModel, make_env, make_forward_model
 from tests.conftest import reachable_env
 
 TOLERANCE = 1e-9
@@ -47,6 +47,7 @@ def assert_matches(env, model, actions):
 def test_matches_env_step_from_reachable_states(env_id):
     env = reachable_env(env_id, seed=3, steps=25)
     model = make_forward_model(env, threads=2)
+    assert isinstance(model, NativeModel), "the native kernel was not built"
     space = env.unwrapped.action_space
     rng = np.random.default_rng(0)
     # Unclipped actions: the control cost uses the raw action, MuJoCo clamps the control.
@@ -83,8 +84,8 @@ def test_matches_on_random_states_and_actions(seed, steps, scale, env_id):
     model.close()
 
 
-@pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5"])
-def test_forced_threaded_backend_matches(env_id):
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Ant-v5", "InvertedDoublePendulum-v5"])
+def test_python_threads_fallback_matches(env_id):
     env = reachable_env(env_id, seed=5, steps=10)
     model = make_forward_model(env, threads=2, backend="threads")
     space = env.unwrapped.action_space

@@ -1,6 +1,7 @@
 """RHEA cycles: determinism, warm start, fitness, and that planning beats random actions."""
 
 import numpy as np
+import pytest
 
 from prhea.config import PlannerConfig
 from prhea.planner import Planner
@@ -97,9 +98,12 @@ def test_warm_start_is_the_shifted_best_verbatim():
     np.testing.assert_array_equal(individual0[4:], np.zeros((2, 3)))  # middle of the box
 
 
-def test_diverged_state_is_terminal_and_never_picked():
+@pytest.mark.parametrize("warm_steps", [0, 7])  # at time 0 and later in an episode
+def test_diverged_state_is_terminal_and_never_picked(warm_steps):
     env, model = hopper()
     env.reset(seed=0)
+    for _ in range(warm_steps):
+        env.step(np.zeros(3))
     good = model.capture(env.unwrapped.data)
     physics = good.physics.copy()
     nq = model.model.nq

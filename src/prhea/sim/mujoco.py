@@ -22,6 +22,7 @@ it beside the full physics state, so rollouts match `env.step` to round-off.
 from __future__ import annotations
 
 import copy
+import ctypes
 import itertools
 import os
 from collections.abc import Callable
@@ -33,12 +34,11 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
-from mujoco import rollout as mj_rollout
-
+from prhea.sim import native
 from prhea.sim.tasks import PAPER_TASKS, Field, Record, Task, native_task
 
 FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
-CTRL = mujoco.mjtState.mjSTATE_CTRL
+MJ_MAXVAL = 1e10  # MuJoCo's mjMAXVAL: larger qpos/qvel/qacc values make it reset the data
 
 
 class UnsupportedEnvError(ValueError):
@@ -164,9 +164,7 @@ class ForwardModel:
         def source(t: int, k: int, alive: np.ndarray, last: Record) -> np.ndarray:
             return actions[alive, t : t + k]
 
-        return self._run(
-            start, n, horizon, source, self._chunk(horizon), record_obs, self._advance_batch
-        )
+        return self._run(start, n, horizon, source, self._chunk(horizon), record_obs)
 
     def simulate_policy(
         self,
@@ -185,10 +183,11 @@ class ForwardModel:
                 raise ValueError("policy returned NaN or infinite actions")
             return actions[:, None, :]
 
-        return self._run(start, population, horizon, source, 1, record_obs, self._advance)
+        return self._run(start, population, horizon, source, 1, record_obs)
 
     def _chunk(self, horizon: int) -> int:
-        """Env steps per backend call between termination checks of open-loop sequences."""
+        """Env steps per backend call for open-loop sequences; backends stop sequences at
+        their first terminal step themselves, so one call covers the whole horizon."""
         return horizon
 
     def _run(
@@ -199,7 +198,6 @@ class ForwardModel:
         source: ActionSource,
         chunk: int,
         record_obs: bool,
-        advance: Callable[[Any, np.ndarray], tuple[Any, Record]],
     ) -> Rollout:
         if n < 1 or horizon < 1:
             raise ValueError(f"need at least one sequence of one step, got N={n}, H={horizon}")
@@ -213,13 +211,16 @@ class ForwardModel:
         last = {key: np.repeat(v[None], n, axis=0) for key, v in start.record.items()}
         before = task.position(last)
         states = self._initial_states(start, n)
+        # MuJoCo resets a state with values beyond mjMAXVAL; a reset at time 0 leaves no trace
+        # in the time, so such a start is marked here.
+        start_diverged = not np.all(np.abs(start.physics) < MJ_MAXVAL)
         alive = np.arange(n)
         t = 0
         while t < horizon and alive.size:
             k = min(chunk, horizon - t)
             a = source(t, k, alive, last)
             actions[alive, t : t + k] = a
-            new_states, rec = advance(self._take(states, alive), a)
+            new_states, rec = self._advance(self._take(states, alive), a)
             self._put(states, alive, new_states)
 
             position = task.position(rec)
@@ -227,6 +228,8 @@ class ForwardModel:
             r = task.reward(rec, prev_position, a)
             prev_time = np.concatenate((last["time"][alive][:, None], rec["time"][:, :-1]), axis=1)
             bad = (rec["time"] - prev_time < self._min_advance) | ~self._finite(rec, r)
+            if t == 0:
+                bad[:, 0] |= start_diverged
             end = task.terminated(rec) | bad
 
             stop = end.any(axis=1)
@@ -280,10 +283,6 @@ class ForwardModel:
     def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
         """Simulate k env steps of m sequences: new states and the record after each step."""
         raise NotImplementedError
-
-    def _advance_batch(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
-        """`_advance` for open-loop batches; a backend may run whole horizons natively here."""
-        return self._advance(states, actions)
 
     def close(self) -> None:
         """Stop the thread pool."""
@@ -341,55 +340,113 @@ class ThreadedModel(ForwardModel):
             self._pool.shutdown()
 
 
-class RolloutModel(ThreadedModel):
-    """Whole-batch `mujoco.rollout` on a persistent native pool, for qpos/qvel-only tasks.
+class NativeModel(ForwardModel):
+    """The native kernel (`prhea/_native.c`): whole batches in C threads, no Python per step.
 
-    Closed-loop rollouts, which need the state after every step, use the threaded stepper.
+    Each thread owns an MjData; the kernel restores state and warm start, steps, runs
+    `mj_rnePostConstraint` where the task reads `cfrc_ext`, copies the task's fields, and stops
+    a sequence at its first step outside the task's healthy ranges.
     """
 
-    def __init__(self, env: gym.Env, task: Task, threads: int | None = None) -> None:
+    def __init__(
+        self, env: gym.Env, task: Task, kernel: native.Kernel, threads: int | None
+    ) -> None:
         super().__init__(env, task, threads)
+        self.kernel = kernel
         m = self.model
+        self._datas = [mujoco.MjData(m) for _ in range(self.threads)]
         self._nstate = mujoco.mj_stateSize(m, FULLPHYSICS)
-        self._qpos = slice(1, 1 + m.nq)
-        self._qvel = slice(1 + m.nq, 1 + m.nq + m.nv)
-        # nthread=0 runs on the calling thread; one MjData per thread either way.
-        self._rollout = mj_rollout.Rollout(nthread=self.threads if self.threads > 1 else 0)
+        fields = self.fields()[1:]  # the kernel reads time with mj_getState
+        views = [[np.asarray(f.read(d)) for f in fields] for d in self._datas]
+        self._layout: list[tuple[str, tuple[int, ...], int]] = [("time", (), 0)]
+        column = 1
+        for field, view in zip(fields, views[0], strict=True):
+            self._layout.append((field.name, view.shape, column))
+            column += view.size
+        self._width = column
+        self._field_len = np.array([v.size for v in views[0]], dtype=np.int64)
+        self._field_ptr = _addresses([native.field_address(v) for row in views for v in row])
+        self._data_ptr = _addresses([d._address for d in self._datas])
+        self._ctrl_ptr = _addresses([native.field_address(d.ctrl) for d in self._datas])
+        self._warm_ptr = _addresses([native.field_address(d.qacc_warmstart) for d in self._datas])
+        self._ranges = self._range_columns()
 
-    def _chunk(self, horizon: int) -> int:
-        # One native call per batch: mujoco.rollout returns no solver warm start, and
-        # restarting a chunk cold costs more solver iterations than the steps that a
-        # terminated sequence simulates past its end (measured in docs/benchmarks.md).
-        return horizon
-
-    def _advance_batch(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
-        physics, warmstart = states
-        m, k, _ = actions.shape
-        fs = self.frame_skip
-        control = np.ascontiguousarray(np.repeat(actions, fs, axis=1))
-        out = np.empty((m, k * fs, self._nstate))
-        sensordata = np.empty((m, k * fs, self.model.nsensordata))
-        self._rollout.rollout(
-            [self.model] * m,
-            self._datas,
-            np.ascontiguousarray(physics),
-            control,
-            control_spec=CTRL.value,
-            skip_checks=True,
-            nstep=k * fs,
-            initial_warmstart=np.ascontiguousarray(warmstart),
-            state=out,
-            sensordata=sensordata,
+    def _range_columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The task's healthy ranges as (column, low, high, closed) of record columns."""
+        columns: list[tuple[int, float, float, int]] = []
+        if self.task.terminates:
+            where = {name: (start, int(np.prod(shape))) for name, shape, start in self._layout}
+            for healthy_range in self.task.ranges:
+                start, size = where[healthy_range.field]
+                for index in np.atleast_1d(np.arange(size)[healthy_range.index]):
+                    columns.append(
+                        (start + int(index), healthy_range.low, healthy_range.high,
+                         int(healthy_range.closed))
+                    )  # fmt: skip
+        col, low, high, closed = zip(*columns, strict=True) if columns else ((), (), (), ())
+        return (
+            np.array(col, dtype=np.int32),
+            np.array(low, dtype=np.float64),
+            np.array(high, dtype=np.float64),
+            np.array(closed, dtype=np.int32),
         )
-        ends = out[:, fs - 1 :: fs]
-        rec = {"time": ends[..., 0], "qpos": ends[..., self._qpos], "qvel": ends[..., self._qvel]}
-        # Whole horizons run in one call (`_chunk`): no later call continues from these
-        # states, so their unknown warm start is marked as such.
-        return (ends[:, -1].copy(), np.full_like(warmstart, np.nan)), rec
 
-    def close(self) -> None:
-        super().close()
-        self._rollout.close()
+    def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
+        physics = np.ascontiguousarray(states[0], dtype=np.float64)
+        warmstart = np.ascontiguousarray(states[1], dtype=np.float64)
+        control = np.ascontiguousarray(actions, dtype=np.float64)
+        m, k, _ = control.shape
+        physics_out, warm_out = np.empty_like(physics), np.empty_like(warmstart)
+        # Zeros, not garbage: rows after an early stop are never read, but must be finite.
+        record = np.zeros((m, k, self._width))
+        steps = np.zeros(m, dtype=np.int32)
+        col, low, high, closed = self._ranges
+        kernel = self.kernel
+        job = native.Job(
+            step=kernel.mj_step,
+            set_state=kernel.mj_set_state,
+            get_state=kernel.mj_get_state,
+            rne_post=kernel.mj_rne_post if self.task.needs_rne_post else None,
+            model=self.model._address,
+            state_spec=FULLPHYSICS.value,
+            nstate=self._nstate,
+            nv=self.model.nv,
+            nu=self.model.nu,
+            frame_skip=self.frame_skip,
+            m=m,
+            k=k,
+            width=self._width,
+            physics_in=native.pointer(physics),
+            warm_in=native.pointer(warmstart),
+            ctrl=native.pointer(control),
+            physics_out=native.pointer(physics_out),
+            warm_out=native.pointer(warm_out),
+            record=native.pointer(record),
+            steps=native.pointer(steps, ctypes.c_int32),
+            nfields=len(self._field_len),
+            field_len=native.pointer(self._field_len, ctypes.c_int64),
+            nranges=len(col),
+            range_col=native.pointer(col, ctypes.c_int32),
+            range_lo=native.pointer(low),
+            range_hi=native.pointer(high),
+            range_closed=native.pointer(closed, ctypes.c_int32),
+            nthread=self.threads,
+            datas=self._data_ptr,
+            ctrl_ptr=self._ctrl_ptr,
+            warm_ptr=self._warm_ptr,
+            field_ptr=self._field_ptr,
+        )
+        if kernel.simulate(ctypes.byref(job)) != 0:
+            raise RuntimeError("the native kernel could not start its threads")
+        rec = {
+            name: record[:, :, start : start + int(np.prod(shape))].reshape(m, k, *shape)
+            for name, shape, start in self._layout
+        }
+        return (physics_out, warm_out), rec
+
+
+def _addresses(values: list[int]) -> ctypes.Array:
+    return (ctypes.c_void_p * len(values))(*values)
 
 
 class _GenericTask(Task):
@@ -491,7 +548,7 @@ def _run_workers(pool: ThreadPoolExecutor | None, work: Callable[[int], None], n
             future.result()
 
 
-BACKENDS = ("auto", "rollout", "threads", "env-copy")
+BACKENDS = ("auto", "native", "threads", "env-copy")
 
 
 def make_forward_model(
@@ -499,8 +556,9 @@ def make_forward_model(
 ) -> ForwardModel:
     """The forward model for `env`: by default the fastest exact one.
 
-    `backend` forces one: "rollout" (qpos/qvel-only tasks), "threads" (any of the 8 paper
-    tasks) or "env-copy" (any MujocoEnv).
+    `backend` forces one: "native" (the C kernel, for the 8 paper tasks), "threads" (Python
+    threads calling mj_step, the fallback where the kernel is not built) or "env-copy" (any
+    MujocoEnv, through the env's own step).
     """
     unwrapped = getattr(env, "unwrapped", env)
     if not isinstance(unwrapped, MujocoEnv):
@@ -512,9 +570,11 @@ def make_forward_model(
         if backend not in ("auto", "env-copy"):
             raise UnsupportedEnvError(f"backend {backend!r} needs a native task; {SUPPORTED}")
         return EnvCopyModel(env, threads)
-    state_only = not (task.fields or task.needs_rne_post)
-    if backend == "rollout" and not state_only:
-        raise ValueError(f"backend 'rollout' cannot compute {type(task).__name__}'s rewards")
-    if backend == "threads" or not state_only:
-        return ThreadedModel(env, task, threads)
-    return RolloutModel(env, task, threads)
+    kernel = native.load() if backend in ("auto", "native") else None
+    if kernel is not None:
+        return NativeModel(env, task, kernel, threads)
+    if backend == "native":
+        raise UnsupportedEnvError(
+            "the native kernel is not built (reinstall prhea with a C compiler)"
+        )
+    return ThreadedModel(env, task, threads)

@@ -41,6 +41,33 @@ class Field:
         return value if self.index is None else value[self.index]
 
 
+@dataclass(frozen=True)
+class Range:
+    """A healthy range: `low < rec[field][..., index] < high` (or <= if `closed`), for all.
+
+    A task's ranges define both its healthy flag and its termination; the native kernel
+    checks the same ranges after every step to stop a sequence at its first terminal step.
+    """
+
+    field: str
+    index: Any
+    low: float
+    high: float
+    closed: bool = False
+
+    def holds(self, rec: Record) -> np.ndarray:
+        value = rec[self.field][..., self.index]
+        if self.closed:
+            ok = (self.low <= value) & (value <= self.high)
+        else:
+            ok = (self.low < value) & (value < self.high)
+        return ok if ok.ndim == rec["time"].ndim else np.all(ok, axis=-1)
+
+
+def _finite(field: str) -> Range:
+    return Range(field, slice(None), -np.inf, np.inf)
+
+
 def _sum_squares(x: np.ndarray) -> np.ndarray:
     return np.sum(np.square(x), axis=-1)
 
@@ -55,6 +82,10 @@ class Task:
 
     fields: tuple[Field, ...] = ()
     needs_rne_post = False
+    ranges: tuple[Range, ...] = ()
+    """Healthy while every range holds."""
+    terminates = False
+    """Whether leaving the healthy ranges ends the episode."""
 
     def __init__(self, env: Any) -> None:
         self.dt = float(env.dt)
@@ -69,8 +100,14 @@ class Task:
     def reward(self, rec: Record, before: np.ndarray, actions: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
+    def healthy(self, rec: Record) -> np.ndarray:
+        healthy = np.ones(rec["time"].shape, dtype=bool)
+        for healthy_range in self.ranges:
+            healthy &= healthy_range.holds(rec)
+        return healthy
+
     def terminated(self, rec: Record) -> np.ndarray:
-        return np.zeros(rec["time"].shape, dtype=bool)
+        return ~self.healthy(rec) & self.terminates
 
     def observation(self, rec: Record) -> np.ndarray:
         raise NotImplementedError
@@ -92,29 +129,21 @@ class Hopper(Task):
         self.forward_weight = env._forward_reward_weight
         self.ctrl_weight = env._ctrl_cost_weight
         self.healthy_reward = env._healthy_reward
-        self.terminate_when_unhealthy = env._terminate_when_unhealthy
-        self.state_range = env._healthy_state_range
-        self.z_range = env._healthy_z_range
-        self.angle_range = env._healthy_angle_range
+        self.terminates = env._terminate_when_unhealthy
         self.skip = int(env._exclude_current_positions_from_observation)
-
-    def healthy(self, rec: Record) -> np.ndarray:
-        qpos = rec["qpos"]
-        z, angle = qpos[..., 1], qpos[..., 2]
-        state = np.concatenate((qpos, rec["qvel"]), axis=-1)[..., 2:]
-        lo, hi = self.state_range
-        healthy_state = np.all((lo < state) & (state < hi), axis=-1)
-        healthy_z = (self.z_range[0] < z) & (z < self.z_range[1])
-        healthy_angle = (self.angle_range[0] < angle) & (angle < self.angle_range[1])
-        return healthy_state & healthy_z & healthy_angle
+        # state_vector()[2:] is qpos[2:] followed by qvel
+        low, high = env._healthy_state_range
+        self.ranges = (
+            Range("qpos", slice(2, None), low, high),
+            Range("qvel", slice(None), low, high),
+            Range("qpos", 1, *env._healthy_z_range),
+            Range("qpos", 2, *env._healthy_angle_range),
+        )
 
     def reward(self, rec: Record, before: np.ndarray, actions: np.ndarray) -> np.ndarray:
         rewards = self.forward_weight * self.forward_velocity(rec, before)
         rewards = rewards + self.healthy(rec) * self.healthy_reward
         return rewards - self.ctrl_weight * _sum_squares(actions)
-
-    def terminated(self, rec: Record) -> np.ndarray:
-        return ~self.healthy(rec) & self.terminate_when_unhealthy
 
     def observation(self, rec: Record) -> np.ndarray:
         return _qpos_qvel_obs(rec, self.skip, clip_velocity=True)
@@ -128,16 +157,12 @@ class Walker2d(Hopper):
         self.forward_weight = env._forward_reward_weight
         self.ctrl_weight = env._ctrl_cost_weight
         self.healthy_reward = env._healthy_reward
-        self.terminate_when_unhealthy = env._terminate_when_unhealthy
-        self.z_range = env._healthy_z_range
-        self.angle_range = env._healthy_angle_range
+        self.terminates = env._terminate_when_unhealthy
         self.skip = int(env._exclude_current_positions_from_observation)
-
-    def healthy(self, rec: Record) -> np.ndarray:
-        z, angle = rec["qpos"][..., 1], rec["qpos"][..., 2]
-        healthy_z = (self.z_range[0] < z) & (z < self.z_range[1])
-        healthy_angle = (self.angle_range[0] < angle) & (angle < self.angle_range[1])
-        return healthy_z & healthy_angle
+        self.ranges = (
+            Range("qpos", 1, *env._healthy_z_range),
+            Range("qpos", 2, *env._healthy_angle_range),
+        )
 
 
 class HalfCheetah(Task):
@@ -171,15 +196,14 @@ class Swimmer(HalfCheetah):
 class InvertedPendulum(Task):
     """InvertedPendulum-v5: reward 1 while the pole stays within 0.2 rad."""
 
+    terminates = True
+    ranges = (_finite("qpos"), _finite("qvel"), Range("qpos", 1, -0.2, 0.2, closed=True))
+
     def observation(self, rec: Record) -> np.ndarray:
         return np.concatenate((rec["qpos"], rec["qvel"]), axis=-1)
 
-    def terminated(self, rec: Record) -> np.ndarray:
-        obs = self.observation(rec)
-        return ~np.all(np.isfinite(obs), axis=-1) | (np.abs(obs[..., 1]) > 0.2)
-
     def reward(self, rec: Record, before: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        return (~self.terminated(rec)).astype(np.float64)
+        return self.healthy(rec).astype(np.float64)
 
 
 class InvertedDoublePendulum(Task):
@@ -189,20 +213,20 @@ class InvertedDoublePendulum(Task):
         Field("tip", "site_xpos", 0),
         Field("cart_constraint", "qfrc_constraint", slice(0, 1)),
     )
+    terminates = True
+    # v5 ends the episode when the tip's height y <= 1 (a NaN y counts as terminal here)
+    ranges = (Range("tip", 2, 1.0, np.inf),)
 
     def __init__(self, env: InvertedDoublePendulumEnv) -> None:
         super().__init__(env)
         self.healthy_reward = env._healthy_reward
-
-    def terminated(self, rec: Record) -> np.ndarray:
-        return rec["tip"][..., 2] <= 1
 
     def reward(self, rec: Record, before: np.ndarray, actions: np.ndarray) -> np.ndarray:
         x, y = rec["tip"][..., 0], rec["tip"][..., 2]
         v1, v2 = rec["qvel"][..., 1], rec["qvel"][..., 2]
         dist_penalty = 0.01 * x**2 + (y - 2) ** 2
         vel_penalty = 1e-3 * v1**2 + 5e-3 * v2**2
-        alive_bonus = self.healthy_reward * (~self.terminated(rec))
+        alive_bonus = self.healthy_reward * self.healthy(rec)
         return alive_bonus - dist_penalty - vel_penalty
 
     def observation(self, rec: Record) -> np.ndarray:
@@ -230,8 +254,12 @@ class Ant(Task):
         self.ctrl_weight = env._ctrl_cost_weight
         self.contact_weight = env._contact_cost_weight
         self.healthy_reward = env._healthy_reward
-        self.terminate_when_unhealthy = env._terminate_when_unhealthy
-        self.z_range = env._healthy_z_range
+        self.terminates = env._terminate_when_unhealthy
+        self.ranges = (
+            _finite("qpos"),
+            _finite("qvel"),
+            Range("qpos", 2, *env._healthy_z_range, closed=True),
+        )
         self.force_range = env._contact_force_range
         self.skip = 2 * int(env._exclude_current_positions_from_observation)
         self.include_cfrc_ext = env._include_cfrc_ext_in_observation
@@ -244,11 +272,6 @@ class Ant(Task):
     def position(self, rec: Record) -> np.ndarray:
         return rec["main_xy"]
 
-    def healthy(self, rec: Record) -> np.ndarray:
-        state = np.concatenate((rec["qpos"], rec["qvel"]), axis=-1)
-        z = state[..., 2]
-        return np.all(np.isfinite(state), axis=-1) & (self.z_range[0] <= z) & (z <= self.z_range[1])
-
     def contact_forces(self, rec: Record) -> np.ndarray:
         return np.clip(rec["cfrc_ext"], *self.force_range)
 
@@ -258,9 +281,6 @@ class Ant(Task):
         forces = self.contact_forces(rec)
         contact_cost = self.contact_weight * np.sum(np.square(forces), axis=(-2, -1))
         return rewards - (self.ctrl_weight * _sum_squares(actions) + contact_cost)
-
-    def terminated(self, rec: Record) -> np.ndarray:
-        return ~self.healthy(rec) & self.terminate_when_unhealthy
 
     def observation(self, rec: Record) -> np.ndarray:
         parts = [rec["qpos"][..., self.skip :], rec["qvel"]]
@@ -289,8 +309,8 @@ class Humanoid(Task):
         self.contact_weight = env._contact_cost_weight
         self.contact_cost_range = env._contact_cost_range
         self.healthy_reward = env._healthy_reward
-        self.terminate_when_unhealthy = env._terminate_when_unhealthy
-        self.z_range = env._healthy_z_range
+        self.terminates = env._terminate_when_unhealthy
+        self.ranges = (Range("qpos", 2, *env._healthy_z_range),)
         self.skip = 2 * int(env._exclude_current_positions_from_observation)
         self.body_mass = np.array(env.model.body_mass)
         self.include = (
@@ -304,19 +324,12 @@ class Humanoid(Task):
         num = np.einsum("b,...bj->...j", self.body_mass, rec["xipos"])
         return (num / self.body_mass.sum())[..., 0:2]
 
-    def healthy(self, rec: Record) -> np.ndarray:
-        z = rec["qpos"][..., 2]
-        return (self.z_range[0] < z) & (z < self.z_range[1])
-
     def reward(self, rec: Record, before: np.ndarray, actions: np.ndarray) -> np.ndarray:
         rewards = self.forward_weight * self.forward_velocity(rec, before)
         rewards = rewards + self.healthy(rec) * self.healthy_reward
         contact_cost = self.contact_weight * np.sum(np.square(rec["cfrc_ext"]), axis=(-2, -1))
         contact_cost = np.clip(contact_cost, *self.contact_cost_range)
         return rewards - (self.ctrl_weight * _sum_squares(actions) + contact_cost)
-
-    def terminated(self, rec: Record) -> np.ndarray:
-        return ~self.healthy(rec) & self.terminate_when_unhealthy
 
     def observation(self, rec: Record) -> np.ndarray:
         parts = [rec["qpos"][..., self.skip :], rec["qvel"]]

@@ -1,0 +1,109 @@
+"""ctypes binding of the native rollout kernel (`prhea/_native.c`).
+
+The kernel steps whole batches in POSIX threads with no Python in the loop, stops each
+sequence at its first terminal step, and records the MjData fields the task reads. The
+MuJoCo functions it calls are looked up in the libmujoco that the `mujoco` package loaded,
+so both share one MuJoCo. `load()` returns None where the kernel was not built.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+from functools import cache
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+_double_p = ctypes.POINTER(ctypes.c_double)
+_int32_p = ctypes.POINTER(ctypes.c_int32)
+_int64_p = ctypes.POINTER(ctypes.c_int64)
+_void_pp = ctypes.POINTER(ctypes.c_void_p)
+
+
+class Job(ctypes.Structure):
+    """Mirror of `prhea_job` in `_native.c`."""
+
+    _fields_ = [
+        ("step", ctypes.c_void_p),
+        ("set_state", ctypes.c_void_p),
+        ("get_state", ctypes.c_void_p),
+        ("rne_post", ctypes.c_void_p),
+        ("model", ctypes.c_void_p),
+        ("state_spec", ctypes.c_int32),
+        ("nstate", ctypes.c_int32),
+        ("nv", ctypes.c_int32),
+        ("nu", ctypes.c_int32),
+        ("frame_skip", ctypes.c_int32),
+        ("m", ctypes.c_int32),
+        ("k", ctypes.c_int32),
+        ("width", ctypes.c_int32),
+        ("physics_in", _double_p),
+        ("warm_in", _double_p),
+        ("ctrl", _double_p),
+        ("physics_out", _double_p),
+        ("warm_out", _double_p),
+        ("record", _double_p),
+        ("steps", _int32_p),
+        ("nfields", ctypes.c_int32),
+        ("field_len", _int64_p),
+        ("nranges", ctypes.c_int32),
+        ("range_col", _int32_p),
+        ("range_lo", _double_p),
+        ("range_hi", _double_p),
+        ("range_closed", _int32_p),
+        ("nthread", ctypes.c_int32),
+        ("datas", _void_pp),
+        ("ctrl_ptr", _void_pp),
+        ("warm_ptr", _void_pp),
+        ("field_ptr", _void_pp),
+        ("next", ctypes.c_int32),
+    ]
+
+
+class Kernel:
+    """The loaded kernel and the MuJoCo function pointers it needs."""
+
+    def __init__(self, library: ctypes.CDLL, libmujoco: ctypes.CDLL) -> None:
+        self.simulate = library.prhea_simulate
+        self.simulate.argtypes = [ctypes.POINTER(Job)]
+        self.simulate.restype = ctypes.c_int
+
+        def address(name: str) -> int:
+            return ctypes.cast(getattr(libmujoco, name), ctypes.c_void_p).value
+
+        self.mj_step = address("mj_step")
+        self.mj_set_state = address("mj_setState")
+        self.mj_get_state = address("mj_getState")
+        self.mj_rne_post = address("mj_rnePostConstraint")
+
+
+def _libmujoco() -> Path | None:
+    folder = Path(mujoco.__file__).parent
+    candidates = sorted(folder.glob("libmujoco.so*")) + sorted(folder.glob("libmujoco*.dylib"))
+    return candidates[0] if candidates else None
+
+
+@cache
+def load() -> Kernel | None:
+    """The native kernel, or None if it was not built or MuJoCo's library is not found."""
+    spec = importlib.util.find_spec("prhea._native")
+    libmujoco = _libmujoco()
+    if spec is None or spec.origin is None or libmujoco is None:
+        return None
+    try:
+        return Kernel(ctypes.CDLL(spec.origin), ctypes.CDLL(str(libmujoco)))
+    except OSError:
+        return None
+
+
+def pointer(array: np.ndarray, ctype=ctypes.c_double):
+    return array.ctypes.data_as(ctypes.POINTER(ctype))
+
+
+def field_address(view: np.ndarray) -> int:
+    """Address of an MjData field view; it must be contiguous memory inside the MjData."""
+    if view.base is None or not view.flags.c_contiguous or view.dtype != np.float64:
+        raise ValueError("a native field must be a contiguous float64 view into MjData")
+    return view.ctypes.data
