@@ -34,6 +34,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
 from prhea.sim import native
 from prhea.sim.tasks import PAPER_TASKS, Field, Record, Task, native_task
 
