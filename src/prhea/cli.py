@@ -12,7 +12,11 @@ import numpy as np
 
 from prhea.config import PlannerConfig
 from prhea.optim.cmaes import OPTIMIZERS
-from prhea.sim.mujoco import BACKENDS
+from prhea.sim.mujoco import BACKENDS, make_env
+
+
+class UsageError(ValueError):
+    """Options that do not go together."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -56,7 +60,7 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _add_planner_options(parser: argparse.ArgumentParser, generations: int) -> None:
+def _add_planner_options(parser: argparse.ArgumentParser, generations: int | None) -> None:
     group = parser.add_argument_group("planner (paper defaults)")
     group.add_argument(
         "--horizon", type=_at_least(1), default=20, help="planning horizon H in env steps"
@@ -65,7 +69,8 @@ def _add_planner_options(parser: argparse.ArgumentParser, generations: int) -> N
         "--generations",
         type=_at_least(1),
         default=generations,
-        help="CMA-ES generations NG per planning cycle",
+        help="CMA-ES generations NG per planning cycle"
+        + (" (default 20 for rhea, 5 for prhea)" if generations is None else ""),
     )
     group.add_argument(
         "--population-size",
@@ -130,7 +135,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     play.add_argument("env_id", help="Gymnasium id, e.g. Hopper-v5")
     play.add_argument(
-        "--algo", choices=["rhea"], default="rhea", help="planning algorithm (rhea: no priors)"
+        "--algo",
+        choices=["rhea", "prhea"],
+        default="rhea",
+        help="rhea: CMA-ES alone (defaults H=20, NG=20); prhea: with the learned policy and "
+        "value of --checkpoint (defaults H=20, NG=5)",
+    )
+    play.add_argument(
+        "--checkpoint",
+        metavar="PATH",
+        default=None,
+        help="for --algo prhea: a training run directory or a checkpoint .npz file",
     )
     play.add_argument("--episodes", type=_at_least(1), default=1, help="number of episodes to play")
     play.add_argument("--seed", type=_at_least(0), default=0, help="episode i resets with seed + i")
@@ -151,7 +166,106 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", action="store_true", help="print one JSON object on stdout and nothing else"
     )
     play.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    _add_planner_options(play, generations=20)
+    _add_planner_options(play, generations=None)
+
+    train = sub.add_parser(
+        "train",
+        help="train p-RHEA's policy and value networks (Algorithm 1)",
+        description="Train p-RHEA (Algorithm 1): plan with the learned prior, execute "
+        "T = max(1, floor(L*/2)) steps in the real env, store the samples, learn. The budget "
+        "counts simulator steps spent planning. Ctrl-C or SIGTERM checkpoints and exits 0.",
+    )
+    train.add_argument("env_id", nargs="?", default=None, help="Gymnasium id, e.g. Hopper-v5")
+    train.add_argument("--seed", type=_at_least(0), default=0, help="run seed (networks, search)")
+    train.add_argument(
+        "--budget",
+        type=_at_least(1),
+        default=None,
+        help="simulator steps spent planning (default 10M; 50M for Ant, HalfCheetah, Humanoid "
+        "and Swimmer, as in the paper)",
+    )
+    train.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="RUN_DIR",
+        help="run directory (default runs/<env>-prhea-<seed>-<time>)",
+    )
+    train.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        metavar="RUN_DIR",
+        help="continue the run in RUN_DIR exactly where its checkpoint stopped",
+    )
+    train.add_argument(
+        "--threads",
+        type=_at_least(1),
+        default=None,
+        help="simulation threads (default: all cores available to this process)",
+    )
+    train.add_argument(
+        "--checkpoint-every",
+        type=_at_least(1),
+        default=500,
+        metavar="CYCLES",
+        help="write a checkpoint every this many planning cycles",
+    )
+    train.add_argument(
+        "--checkpoint-minutes",
+        type=_positive_float,
+        default=5.0,
+        help="and at least every this many minutes",
+    )
+    train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    group = train.add_argument_group("p-RHEA hyperparameters (Table IV defaults)")
+    group.add_argument("--horizon", type=_at_least(1), default=20, help="planning horizon H")
+    group.add_argument(
+        "--generations", type=_at_least(1), default=5, help="CMA-ES generations NG per cycle"
+    )
+    group.add_argument(
+        "--population-size",
+        type=_at_least(2),
+        default=None,
+        help="population NP (default 4 + floor(3 ln D), D = H x action dim)",
+    )
+    group.add_argument("--gamma", type=_probability, default=0.99, help="discount factor")
+    group.add_argument(
+        "--reward-scale", type=_positive_float, default=0.1, help="reward scale c of the fitness"
+    )
+    group.add_argument(
+        "--sigma-scale",
+        type=_positive_float,
+        default=0.3,
+        help="CMA-ES initial step size as a fraction of each action's range",
+    )
+    group.add_argument(
+        "--optimizer", choices=sorted(OPTIMIZERS), default="cmaes", help="sequence optimiser"
+    )
+    group.add_argument(
+        "--buffer-size", type=_at_least(1), default=20_000, help="replay buffer size V"
+    )
+    group.add_argument(
+        "--replay-start",
+        type=_at_least(0),
+        default=5_000,
+        help="replay start size V_start: learning and the value term begin here",
+    )
+    group.add_argument("--batch-size", type=_at_least(1), default=32, help="minibatch size")
+    group.add_argument(
+        "--updates-per-cycle", type=_at_least(1), default=50, help="training times per cycle NT"
+    )
+    group.add_argument(
+        "--learning-rate", type=_positive_float, default=3e-3, help="RMSProp learning rate"
+    )
+    group.add_argument("--rms-decay", type=_probability, default=0.99, help="RMSProp decay factor")
+    group.add_argument("--rms-eps", type=_positive_float, default=1e-5, help="RMSProp epsilon")
+    group.add_argument(
+        "--max-grad-norm", type=_positive_float, default=0.5, help="gradient clipping (global norm)"
+    )
+    group.add_argument(
+        "--max-episode-steps", type=_at_least(1), default=1000, help="episode length limit"
+    )
 
     bench = sub.add_parser(
         "bench",
@@ -196,20 +310,34 @@ def _progress(total: int | None, desc: str, disable: bool):
 def cmd_play(args: argparse.Namespace) -> int:
     from prhea.planner import Planner
     from prhea.play import play_episode, save_trajectory
-    from prhea.sim.mujoco import make_env, make_forward_model
+    from prhea.prior import LearnedPrior
+    from prhea.sim.mujoco import make_forward_model
 
+    if args.generations is None:
+        args.generations = 5 if args.algo == "prhea" else 20
+    if args.algo == "prhea" and args.checkpoint is None:
+        raise UsageError("--algo prhea needs --checkpoint RUN_DIR")
+    if args.algo == "rhea" and args.checkpoint is not None:
+        raise UsageError("--checkpoint is for --algo prhea")
     config = _planner_config(args)
     env = make_env(args.env_id)
     limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 1000
     max_steps = args.max_steps or limit
     model = make_forward_model(env, args.threads)
+    params = None
+    if args.algo == "prhea":
+        from prhea.checkpoint import load_params
+
+        params = load_params(args.checkpoint, args.env_id, model.obs_dim, model.action_dim)
     population_size = Planner(model, config, np.random.default_rng(0)).population_size
     episodes = []
     quiet = args.json or args.no_progress
     try:
         for i in range(args.episodes):
             seed = args.seed + i
-            planner = Planner(model, config, np.random.default_rng(seed))
+            rng = np.random.default_rng(seed)
+            prior = LearnedPrior(params, rng) if params is not None else None
+            planner = Planner(model, config, rng, prior)
             bar = _progress(max_steps, f"episode {i + 1}/{args.episodes} seed {seed}", quiet)
 
             def on_step(step: int, score: float, sim_steps: int, rate: float, bar=bar) -> None:
@@ -254,6 +382,72 @@ def cmd_play(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    import time
+
+    from prhea.train import TrainConfig, Trainer
+
+    if args.resume is not None:
+        if args.out is not None:
+            raise UsageError("--resume continues its own run directory; drop --out")
+        trainer = Trainer.resume(args.resume, args.threads, args.budget)
+    else:
+        if args.env_id is None:
+            raise UsageError("give ENV_ID, or --resume RUN_DIR")
+        make_env(args.env_id).close()  # a clear error for an unknown id, before any output
+        config = TrainConfig(
+            env_id=args.env_id,
+            seed=args.seed,
+            budget=args.budget or 0,
+            horizon=args.horizon,
+            generations=args.generations,
+            population_size=args.population_size,
+            gamma=args.gamma,
+            reward_scale=args.reward_scale,
+            sigma_scale=args.sigma_scale,
+            optimizer=args.optimizer,
+            buffer_size=args.buffer_size,
+            replay_start=min(args.replay_start, args.buffer_size),
+            batch_size=args.batch_size,
+            updates_per_cycle=args.updates_per_cycle,
+            learning_rate=args.learning_rate,
+            rms_decay=args.rms_decay,
+            rms_eps=args.rms_eps,
+            max_grad_norm=args.max_grad_norm,
+            max_episode_steps=args.max_episode_steps,
+            checkpoint_every_cycles=args.checkpoint_every,
+            checkpoint_every_minutes=args.checkpoint_minutes,
+        )
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        out = args.out or Path("runs") / f"{args.env_id}-prhea-{args.seed}-{stamp}"
+        trainer = Trainer.create(config, out, args.threads)
+    budget = trainer.config.total_budget
+    bar = _progress(budget, f"train {trainer.config.env_id}", args.no_progress)
+    bar.unit, bar.unit_scale = "sim step", True
+    bar.update(trainer.counters.sim_steps)
+
+    def progress(counters, rate: float) -> None:
+        bar.set_postfix(
+            episodes=counters.episodes,
+            last_score=f"{trainer.last_score:.1f}" if trainer.last_score is not None else "-",
+            sim_steps_s=f"{rate:.0f}",
+            refresh=False,
+        )
+        bar.update(min(counters.sim_steps, budget) - bar.n)
+
+    counters = trainer.run(progress)
+    bar.close()
+    done = counters.sim_steps >= budget
+    print(
+        f"{'finished' if done else 'stopped; resume with --resume'} {trainer.run_dir}: "
+        f"{counters.sim_steps} sim steps, {counters.episodes} episodes, "
+        f"{counters.wall_s:.0f} s",
+        file=sys.stderr,
+    )
+    print(trainer.run_dir)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from prhea.bench import run_bench
 
@@ -288,15 +482,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from prhea.checkpoint import CheckpointError
     from prhea.play import ForwardModelMismatchError
     from prhea.sim.mujoco import UnsupportedEnvError
 
     _quiet_mujoco_warnings()
     args = build_parser().parse_args(argv)
-    commands = {"play": cmd_play, "bench": cmd_bench}
+    commands = {"play": cmd_play, "train": cmd_train, "bench": cmd_bench}
     try:
         return commands[args.command](args)
-    except UnsupportedEnvError as exc:
+    except (UnsupportedEnvError, UsageError, CheckpointError, FileExistsError) as exc:
         print(f"prhea: error: {exc}", file=sys.stderr)
         return 2
     except ForwardModelMismatchError as exc:

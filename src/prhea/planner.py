@@ -85,6 +85,13 @@ class Planner:
         """Forget the warm start (a new episode)."""
         self._warm_start = self._best = None
 
+    def warm_start(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The warm start for the next cycle and the last best sequence (for checkpoints)."""
+        return self._warm_start, self._best
+
+    def set_warm_start(self, warm_start: np.ndarray | None, best: np.ndarray | None) -> None:
+        self._warm_start, self._best = warm_start, best
+
     def advance(self, steps: int) -> None:
         """The env executed `steps` actions of the last plan: shift it into the warm start.
 
@@ -141,10 +148,13 @@ class Planner:
     ) -> tuple[np.ndarray, Rollout]:
         """Generation g's solutions (NP, D) and their rollouts (Algorithm 1, lines 3-8)."""
         if generation == 0 and self.prior is not None:
-            rollout = self.prior.first_generation(self.model, state, shape[0], shape[1])
-            if self._warm_start is not None:
-                warm = self.model.simulate(state, self._warm_start.reshape(1, *shape[1:]))
-                rollout = _replace_first(rollout, warm)
+            # Individual 0 is the shifted previous best, the rest are policy rollouts; CMA-ES
+            # is told them as if it had sampled them.
+            warm = self._warm_start is not None
+            rollout = self.prior.first_generation(self.model, state, shape[0] - warm, shape[1])
+            if warm:
+                best = self.model.simulate(state, self._warm_start.reshape(1, *shape[1:]))
+                rollout = _concatenate(best, rollout)
             return rollout.actions.reshape(shape[0], -1), rollout
         injected = self._warm_start if generation == 0 else None
         solutions = optimizer.ask(injected)
@@ -172,11 +182,9 @@ class Planner:
         return out
 
 
-def _replace_first(population: Rollout, single: Rollout) -> Rollout:
-    """`population` with individual 0 replaced by the one sequence of `single`."""
-    fields = {}
-    for name in ("actions", "rewards", "lengths", "terminated", "diverged", "final_obs"):
-        merged = getattr(population, name).copy()
-        merged[0] = getattr(single, name)[0]
-        fields[name] = merged
-    return Rollout(**fields)
+def _concatenate(first: Rollout, second: Rollout) -> Rollout:
+    """The individuals of `first` followed by those of `second`."""
+    fields = ("actions", "rewards", "lengths", "terminated", "diverged", "final_obs")
+    return Rollout(
+        **{name: np.concatenate((getattr(first, name), getattr(second, name))) for name in fields}
+    )

@@ -147,6 +147,15 @@ class ForwardModel:
         mujoco.mj_getState(self.model, data, physics, FULLPHYSICS)
         return SimState(physics, np.array(data.qacc_warmstart), self.read_record(data))
 
+    def restore(self, data: Any, state: SimState) -> None:
+        """Put a captured state back into an env's MjData, so that its next `step` continues
+        exactly: the full physics state, the warm start, and the quantities `step` reads
+        before it simulates (e.g. Ant's main-body position)."""
+        mujoco.mj_setState(self.model, data, state.physics, FULLPHYSICS)
+        data.qacc_warmstart[:] = state.warmstart
+        for field in self.task.fields:
+            field.write(data, state.record[field.name])
+
     def observation(self, state: SimState) -> np.ndarray:
         return self.task.observation(state.record)
 
@@ -359,10 +368,10 @@ class NativeModel(ForwardModel):
         self._nstate = mujoco.mj_stateSize(m, FULLPHYSICS)
         fields = self.fields()[1:]  # the kernel reads time with mj_getState
         views = [[np.asarray(f.read(d)) for f in fields] for d in self._datas]
-        self._layout: list[tuple[str, tuple[int, ...], int]] = [("time", (), 0)]
+        self._layout: list[tuple[str, tuple[int, ...], int, int]] = [("time", (), 0, 1)]
         column = 1
         for field, view in zip(fields, views[0], strict=True):
-            self._layout.append((field.name, view.shape, column))
+            self._layout.append((field.name, view.shape, column, view.size))
             column += view.size
         self._width = column
         self._field_len = np.array([v.size for v in views[0]], dtype=np.int64)
@@ -371,12 +380,13 @@ class NativeModel(ForwardModel):
         self._ctrl_ptr = _addresses([native.field_address(d.ctrl) for d in self._datas])
         self._warm_ptr = _addresses([native.field_address(d.qacc_warmstart) for d in self._datas])
         self._ranges = self._range_columns()
+        self._job_template = self._job()
 
     def _range_columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The task's healthy ranges as (column, low, high, closed) of record columns."""
         columns: list[tuple[int, float, float, int]] = []
         if self.task.terminates:
-            where = {name: (start, int(np.prod(shape))) for name, shape, start in self._layout}
+            where = {name: (start, size) for name, _, start, size in self._layout}
             for healthy_range in self.task.ranges:
                 start, size = where[healthy_range.field]
                 for index in np.atleast_1d(np.arange(size)[healthy_range.index]):
@@ -392,18 +402,10 @@ class NativeModel(ForwardModel):
             np.array(closed, dtype=np.int32),
         )
 
-    def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
-        physics = np.ascontiguousarray(states[0], dtype=np.float64)
-        warmstart = np.ascontiguousarray(states[1], dtype=np.float64)
-        control = np.ascontiguousarray(actions, dtype=np.float64)
-        m, k, _ = control.shape
-        physics_out, warm_out = np.empty_like(physics), np.empty_like(warmstart)
-        # Zeros, not garbage: rows after an early stop are never read, but must be finite.
-        record = np.zeros((m, k, self._width))
-        steps = np.zeros(m, dtype=np.int32)
-        col, low, high, closed = self._ranges
-        kernel = self.kernel
-        job = native.Job(
+    def _job(self) -> native.Job:
+        """The kernel's job with everything that does not change between calls."""
+        kernel, (col, low, high, closed) = self.kernel, self._ranges  # arrays kept by self
+        return native.Job(
             step=kernel.mj_step,
             set_state=kernel.mj_set_state,
             get_state=kernel.mj_get_state,
@@ -414,34 +416,40 @@ class NativeModel(ForwardModel):
             nv=self.model.nv,
             nu=self.model.nu,
             frame_skip=self.frame_skip,
-            m=m,
-            k=k,
             width=self._width,
-            physics_in=native.pointer(physics),
-            warm_in=native.pointer(warmstart),
-            ctrl=native.pointer(control),
-            physics_out=native.pointer(physics_out),
-            warm_out=native.pointer(warm_out),
-            record=native.pointer(record),
-            steps=native.pointer(steps, ctypes.c_int32),
             nfields=len(self._field_len),
-            field_len=native.pointer(self._field_len, ctypes.c_int64),
+            field_len=self._field_len.ctypes.data,
             nranges=len(col),
-            range_col=native.pointer(col, ctypes.c_int32),
-            range_lo=native.pointer(low),
-            range_hi=native.pointer(high),
-            range_closed=native.pointer(closed, ctypes.c_int32),
+            range_col=col.ctypes.data,
+            range_lo=low.ctypes.data,
+            range_hi=high.ctypes.data,
+            range_closed=closed.ctypes.data,
             nthread=self.threads,
-            datas=self._data_ptr,
-            ctrl_ptr=self._ctrl_ptr,
-            warm_ptr=self._warm_ptr,
-            field_ptr=self._field_ptr,
+            datas=ctypes.addressof(self._data_ptr),
+            ctrl_ptr=ctypes.addressof(self._ctrl_ptr),
+            warm_ptr=ctypes.addressof(self._warm_ptr),
+            field_ptr=ctypes.addressof(self._field_ptr),
         )
-        if kernel.simulate(ctypes.byref(job)) != 0:
+
+    def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
+        physics = np.ascontiguousarray(states[0], dtype=np.float64)
+        warmstart = np.ascontiguousarray(states[1], dtype=np.float64)
+        control = np.ascontiguousarray(actions, dtype=np.float64)
+        m, k, _ = control.shape
+        physics_out, warm_out = np.empty_like(physics), np.empty_like(warmstart)
+        # Zeros, not garbage: rows after an early stop are never read, but must be finite.
+        record = np.zeros((m, k, self._width))
+        steps = np.zeros(m, dtype=np.int32)
+        job = self._job_template
+        job.m, job.k = m, k
+        job.physics_in, job.warm_in = physics.ctypes.data, warmstart.ctypes.data
+        job.ctrl, job.record, job.steps = control.ctypes.data, record.ctypes.data, steps.ctypes.data
+        job.physics_out, job.warm_out = physics_out.ctypes.data, warm_out.ctypes.data
+        if self.kernel.simulate(ctypes.byref(job)) != 0:
             raise RuntimeError("the native kernel could not start its threads")
         rec = {
-            name: record[:, :, start : start + int(np.prod(shape))].reshape(m, k, *shape)
-            for name, shape, start in self._layout
+            name: record[:, :, start : start + size].reshape(m, k, *shape)
+            for name, shape, start, size in self._layout
         }
         return (physics_out, warm_out), rec
 

@@ -16,11 +16,6 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-_double_p = ctypes.POINTER(ctypes.c_double)
-_int32_p = ctypes.POINTER(ctypes.c_int32)
-_int64_p = ctypes.POINTER(ctypes.c_int64)
-_void_pp = ctypes.POINTER(ctypes.c_void_p)
-
 
 class Job(ctypes.Structure):
     """Mirror of `prhea_job` in `_native.c`."""
@@ -39,25 +34,26 @@ class Job(ctypes.Structure):
         ("m", ctypes.c_int32),
         ("k", ctypes.c_int32),
         ("width", ctypes.c_int32),
-        ("physics_in", _double_p),
-        ("warm_in", _double_p),
-        ("ctrl", _double_p),
-        ("physics_out", _double_p),
-        ("warm_out", _double_p),
-        ("record", _double_p),
-        ("steps", _int32_p),
+        # array addresses (`ndarray.ctypes.data`), set per call
+        ("physics_in", ctypes.c_void_p),
+        ("warm_in", ctypes.c_void_p),
+        ("ctrl", ctypes.c_void_p),
+        ("physics_out", ctypes.c_void_p),
+        ("warm_out", ctypes.c_void_p),
+        ("record", ctypes.c_void_p),
+        ("steps", ctypes.c_void_p),
         ("nfields", ctypes.c_int32),
-        ("field_len", _int64_p),
+        ("field_len", ctypes.c_void_p),
         ("nranges", ctypes.c_int32),
-        ("range_col", _int32_p),
-        ("range_lo", _double_p),
-        ("range_hi", _double_p),
-        ("range_closed", _int32_p),
+        ("range_col", ctypes.c_void_p),
+        ("range_lo", ctypes.c_void_p),
+        ("range_hi", ctypes.c_void_p),
+        ("range_closed", ctypes.c_void_p),
         ("nthread", ctypes.c_int32),
-        ("datas", _void_pp),
-        ("ctrl_ptr", _void_pp),
-        ("warm_ptr", _void_pp),
-        ("field_ptr", _void_pp),
+        ("datas", ctypes.c_void_p),
+        ("ctrl_ptr", ctypes.c_void_p),
+        ("warm_ptr", ctypes.c_void_p),
+        ("field_ptr", ctypes.c_void_p),
         ("next", ctypes.c_int32),
     ]
 
@@ -96,10 +92,6 @@ def load() -> Kernel | None:
         return Kernel(ctypes.CDLL(spec.origin), ctypes.CDLL(str(libmujoco)))
     except OSError:
         return None
-
-
-def pointer(array: np.ndarray, ctype=ctypes.c_double):
-    return array.ctypes.data_as(ctypes.POINTER(ctype))
 
 
 def field_address(view: np.ndarray) -> int:

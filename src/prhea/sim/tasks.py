@@ -40,6 +40,9 @@ class Field:
         value = getattr(data, self.attr)
         return value if self.index is None else value[self.index]
 
+    def write(self, data: Any, value: np.ndarray) -> None:
+        getattr(data, self.attr)[... if self.index is None else self.index] = value
+
 
 @dataclass(frozen=True)
 class Range:

@@ -1,0 +1,176 @@
+"""The on-disk checkpoint: one `.npz` of named arrays with a JSON header, no pickle.
+
+`docs/checkpoint-format.md` documents every array. A file holds:
+- `header`: UTF-8 JSON as a uint8 array: format name and version, kind ("training" or
+  "weights"), env id, observation and action sizes, the config, library versions, counters,
+  RNG states, and the name, shape and dtype of every other array;
+- `params/...`: the network weights (float32);
+- for kind "training" also `opt/NNN` (optimiser state leaves), `buffer/...` (replay buffer),
+  `planner/...` (warm start) and `env/...` (the training env's state mid-episode).
+
+Files are written atomically (temporary file, fsync, rename) and read with
+`allow_pickle=False`. Any defect gives a `CheckpointError` with a one-line message.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from prhea.nets import param_shapes
+from prhea.play import atomic_write_bytes
+
+FORMAT = "prhea-checkpoint"
+VERSION = 1
+FILENAME = "checkpoint.npz"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: missing, truncated, corrupt, or for another task."""
+
+
+def versions() -> dict[str, str]:
+    import gymnasium
+    import jax
+    import mujoco
+    import optax
+
+    import prhea
+
+    return {
+        "prhea": prhea.__version__,
+        "mujoco": mujoco.__version__,
+        "gymnasium": gymnasium.__version__,
+        "jax": jax.__version__,
+        "optax": optax.__version__,
+        "numpy": np.__version__,
+    }
+
+
+def save(path: Path, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+    """Write `arrays` and `header` (plus format, versions and array shapes) atomically."""
+    arrays = {name: np.asarray(value) for name, value in arrays.items()}
+    for name, value in arrays.items():
+        if value.dtype == object:
+            raise TypeError(f"array {name!r} has dtype object, which would need pickle")
+    full = {
+        "format": FORMAT,
+        "version": VERSION,
+        "versions": versions(),
+        **header,
+        "arrays": {n: {"shape": list(a.shape), "dtype": str(a.dtype)} for n, a in arrays.items()},
+    }
+    payload = np.frombuffer(json.dumps(full, sort_keys=True).encode(), dtype=np.uint8)
+    buffer = io.BytesIO()
+    np.savez(buffer, header=payload, **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def load(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Read a checkpoint file or a run directory's; check it against its own header."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / FILENAME
+    if not path.exists():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {name: f[name] for name in f.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+        raise CheckpointError(f"{path} is truncated or corrupt ({exc})") from None
+    if "header" not in arrays:
+        raise CheckpointError(f"{path} has no header: not a prhea checkpoint")
+    try:
+        header = json.loads(arrays.pop("header").tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{path} has a corrupt header ({exc})") from None
+    if header.get("format") != FORMAT or header.get("version") != VERSION:
+        raise CheckpointError(
+            f"{path} is not a {FORMAT} version {VERSION} file "
+            f"(format {header.get('format')!r}, version {header.get('version')!r})"
+        )
+    declared = header.get("arrays", {})
+    if set(declared) != set(arrays):
+        missing = sorted(set(declared) ^ set(arrays))
+        raise CheckpointError(f"{path} does not hold the arrays its header lists: {missing}")
+    for name, spec in declared.items():
+        if list(arrays[name].shape) != spec["shape"] or str(arrays[name].dtype) != spec["dtype"]:
+            raise CheckpointError(f"{path}: array {name!r} does not match its header")
+    return header, arrays
+
+
+def check_task(header: dict[str, Any], env_id: str, obs_dim: int, action_dim: int) -> None:
+    """Reject a checkpoint made for another task or with other network sizes."""
+    if header.get("env_id") != env_id:
+        raise CheckpointError(f"checkpoint is for {header.get('env_id')!r}, not {env_id!r}")
+    if (header.get("obs_dim"), header.get("action_dim")) != (obs_dim, action_dim):
+        raise CheckpointError(
+            f"checkpoint has obs/action sizes {header.get('obs_dim')}/{header.get('action_dim')}"
+            f", {env_id} has {obs_dim}/{action_dim}"
+        )
+
+
+def params_from(arrays: dict[str, np.ndarray], obs_dim: int, action_dim: int) -> dict:
+    """The `params/...` arrays as a parameter dict, checked against the network shapes."""
+    params = {}
+    for name, shape in param_shapes(obs_dim, action_dim).items():
+        key = f"params/{name}"
+        if key not in arrays:
+            raise CheckpointError(f"checkpoint lacks {key}")
+        if arrays[key].shape != shape:
+            raise CheckpointError(f"{key} has shape {arrays[key].shape}, expected {shape}")
+        params[name] = arrays[key].astype(np.float32)
+    return params
+
+
+def save_weights(
+    path: Path, env_id: str, obs_dim: int, action_dim: int, params: dict, note: str = ""
+) -> None:
+    """A weights-only checkpoint (kind "weights"): what `prhea play --algo prhea` needs."""
+    save(
+        path,
+        {
+            "kind": "weights",
+            "env_id": env_id,
+            "obs_dim": obs_dim,
+            "action_dim": action_dim,
+            "note": note,
+        },
+        {f"params/{k}": np.asarray(v, dtype=np.float32) for k, v in params.items()},
+    )
+
+
+def load_params(path: Path, env_id: str, obs_dim: int, action_dim: int) -> dict:
+    """Network weights from any prhea checkpoint (training or weights) for `env_id`."""
+    header, arrays = load(path)
+    check_task(header, env_id, obs_dim, action_dim)
+    return params_from(arrays, obs_dim, action_dim)
+
+
+def rng_state(rng: np.random.Generator) -> dict[str, Any]:
+    """A generator's state as JSON (PCG64's 128-bit integers as decimal strings)."""
+    state = rng.bit_generator.state
+    return {
+        "bit_generator": state["bit_generator"],
+        "state": {k: str(v) for k, v in state["state"].items()},
+        "has_uint32": state["has_uint32"],
+        "uinteger": state["uinteger"],
+    }
+
+
+def restore_rng(saved: dict[str, Any]) -> np.random.Generator:
+    if saved.get("bit_generator") != "PCG64":
+        raise CheckpointError(f"unsupported generator {saved.get('bit_generator')!r}")
+    rng = np.random.Generator(np.random.PCG64())
+    rng.bit_generator.state = {
+        "bit_generator": "PCG64",
+        "state": {k: int(v) for k, v in saved["state"].items()},
+        "has_uint32": saved["has_uint32"],
+        "uinteger": saved["uinteger"],
+    }
+    return rng

@@ -1,0 +1,49 @@
+"""The learned prior of p-RHEA (Section III-B): a policy for generation 1, a value for s_L."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from prhea.nets import NumpyNets, Params
+from prhea.sim.mujoco import ForwardModel, Rollout, SimState
+
+
+class LearnedPrior:
+    """`planner.Prior` from network parameters.
+
+    Generation 1 is NP closed-loop rollouts: at each step the simulated state goes through the
+    policy, an action is drawn from N(mean, exp(log_std)^2) with `rng`, clipped to the bounds,
+    and simulated (Algorithm 1, line 4). `value_active()` says whether V(s_L) enters the
+    fitness yet (the buffer holds V_start samples; always in real play).
+    """
+
+    def __init__(
+        self,
+        params: Params,
+        rng: np.random.Generator,
+        value_active: Callable[[], bool] = lambda: True,
+    ) -> None:
+        self.nets = NumpyNets(params)
+        self.rng = rng
+        self.value_active = value_active
+
+    def update(self, params: Params) -> None:
+        """Use new network parameters (after a learning step)."""
+        self.nets = NumpyNets(params)
+
+    def first_generation(
+        self, model: ForwardModel, state: SimState, population: int, horizon: int
+    ) -> Rollout:
+        low, high = model.action_low, model.action_high
+
+        def policy(obs: np.ndarray) -> np.ndarray:
+            mean = self.nets.policy_mean(obs)
+            noise = self.rng.standard_normal(mean.shape)
+            return np.clip(mean + self.nets.std * noise, low, high)
+
+        return model.simulate_policy(state, policy, population, horizon)
+
+    def value(self, obs: np.ndarray) -> np.ndarray | None:
+        return self.nets.value(obs) if self.value_active() else None

@@ -1,0 +1,460 @@
+"""p-RHEA training (Algorithm 1): plan -> act in the real env -> store -> learn, repeated.
+
+Each cycle plans from the real env's state with the learned prior, executes
+T = max(1, floor(L*/2)) steps of the best sequence in the real Gymnasium env (checking every
+reward against the planner's prediction), stores the T (state, action, R_t) samples, and runs
+NT minibatch updates once the buffer holds V_start samples. Episodes end at a terminal state
+or after 1000 steps. The budget counts simulator steps spent planning.
+
+A run directory holds `config.json`, `progress.csv` (one row per finished episode),
+TensorBoard event files, `checkpoint.npz` (`prhea.checkpoint`) and `curve.png`. Checkpoints
+are written atomically every `checkpoint_every_cycles` cycles or `checkpoint_every_minutes`,
+and on SIGINT/SIGTERM; `resume` continues exactly where the checkpoint stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import signal
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from prhea import checkpoint
+from prhea.buffer import ReplayBuffer
+from prhea.config import PlannerConfig, default_budget
+from prhea.nets import LearnConfig, init_params, make_optimizer, train_steps
+from prhea.planner import Planner
+from prhea.play import ForwardModelMismatchError, atomic_write_bytes
+from prhea.prior import LearnedPrior
+from prhea.sim.mujoco import SimState, make_env, make_forward_model
+
+CURVE_EVERY_S = 30.0  # redraw curve.png at most this often (and when the run stops)
+
+PROGRESS_COLUMNS = (
+    "sim_steps",
+    "executed_steps",
+    "wall_s",
+    "score",
+    "episode",
+    "length",
+    "policy_loss",
+    "value_loss",
+    "sim_steps_per_s",
+)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a training run (Table IV defaults)."""
+
+    env_id: str
+    seed: int = 0
+    budget: int = 0
+    """Simulator steps spent planning; 0 means the paper's (10M, or 50M for Ant,
+    HalfCheetah, Humanoid and Swimmer)."""
+    horizon: int = 20
+    generations: int = 5
+    population_size: int | None = None
+    gamma: float = 0.99
+    reward_scale: float = 0.1
+    sigma_scale: float = 0.3
+    optimizer: str = "cmaes"
+    buffer_size: int = 20_000
+    replay_start: int = 5_000
+    batch_size: int = 32
+    updates_per_cycle: int = 50
+    learning_rate: float = 3e-3
+    rms_decay: float = 0.99
+    rms_eps: float = 1e-5
+    max_grad_norm: float = 0.5
+    max_episode_steps: int = 1000
+    checkpoint_every_cycles: int = 500
+    checkpoint_every_minutes: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.budget < 0:
+            raise ValueError(f"budget must be >= 0, got {self.budget}")
+        for name in ("buffer_size", "batch_size", "updates_per_cycle", "max_episode_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name.replace('_', '-')} must be >= 1")
+        if not 0 <= self.replay_start <= self.buffer_size:
+            raise ValueError("replay-start must be between 0 and the buffer size")
+        self.planner_config()  # validates the planner settings
+
+    @property
+    def total_budget(self) -> int:
+        return self.budget or default_budget(self.env_id)
+
+    def planner_config(self) -> PlannerConfig:
+        return PlannerConfig(
+            horizon=self.horizon,
+            generations=self.generations,
+            population_size=self.population_size,
+            gamma=self.gamma,
+            reward_scale=self.reward_scale,
+            sigma_scale=self.sigma_scale,
+            optimizer=self.optimizer,
+        )
+
+    def learn_config(self) -> LearnConfig:
+        return LearnConfig(
+            learning_rate=self.learning_rate,
+            rms_decay=self.rms_decay,
+            rms_eps=self.rms_eps,
+            max_grad_norm=self.max_grad_norm,
+            batch_size=self.batch_size,
+            updates_per_cycle=self.updates_per_cycle,
+        )
+
+
+@dataclass
+class Counters:
+    """Progress that a checkpoint must carry."""
+
+    sim_steps: int = 0
+    executed_steps: int = 0
+    cycles: int = 0
+    episodes: int = 0
+    wall_s: float = 0.0
+    episode_return: float = 0.0
+    episode_length: int = 0
+    updates: int = 0
+    policy_loss: float = math.nan
+    value_loss: float = math.nan
+
+
+@contextmanager
+def _stop_on_signals() -> Iterator[Callable[[], bool]]:
+    """While active, SIGINT/SIGTERM set a flag instead of killing; yields its reader."""
+    flag = {"stop": False}
+
+    def handler(signum, frame) -> None:
+        flag["stop"] = True
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield lambda: flag["stop"]
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+class Trainer:
+    """One training run in `run_dir`: `Trainer.create(...)` or `Trainer.resume(...)`."""
+
+    def __init__(self, config: TrainConfig, run_dir: Path, threads: int | None = None) -> None:
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.env = make_env(config.env_id)
+        self.model = make_forward_model(self.env, threads)
+        self.obs_dim, self.action_dim = self.model.obs_dim, self.model.action_dim
+        self.optimizer = make_optimizer(config.learn_config())
+        seeds = np.random.SeedSequence(config.seed).spawn(3)
+        self.planner_rng, self.policy_rng, self.batch_rng = (
+            np.random.default_rng(s) for s in seeds
+        )
+        self.params = init_params(jax.random.key(config.seed), self.obs_dim, self.action_dim)
+        self.opt_state = self.optimizer.init(self.params)
+        self.buffer = ReplayBuffer(config.buffer_size, self.obs_dim, self.action_dim)
+        self.counters = Counters()
+        self.prior = LearnedPrior(
+            self.params, self.policy_rng, lambda: len(self.buffer) >= config.replay_start
+        )
+        self.planner = Planner(self.model, config.planner_config(), self.planner_rng, self.prior)
+        self._writer = None
+        self._curve_drawn = -math.inf
+        self.last_score: float | None = None
+
+    # -- run directory -------------------------------------------------------------------------
+    @classmethod
+    def create(cls, config: TrainConfig, run_dir: Path, threads: int | None = None) -> Trainer:
+        run_dir = Path(run_dir)
+        if (run_dir / checkpoint.FILENAME).exists():
+            raise FileExistsError(f"{run_dir} already holds a run; use --resume {run_dir}")
+        trainer = cls(config, run_dir, threads)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        payload = {"config": dataclasses.asdict(config), "versions": checkpoint.versions()}
+        atomic_write_bytes(run_dir / "config.json", json.dumps(payload, indent=2).encode())
+        atomic_write_bytes(run_dir / "progress.csv", (",".join(PROGRESS_COLUMNS) + "\n").encode())
+        trainer.env.reset(seed=config.seed)
+        return trainer
+
+    @classmethod
+    def resume(
+        cls, run_dir: Path, threads: int | None = None, budget: int | None = None
+    ) -> Trainer:
+        run_dir = Path(run_dir)
+        try:
+            saved = json.loads((run_dir / "config.json").read_text())["config"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise checkpoint.CheckpointError(
+                f"{run_dir} has no readable config.json ({exc})"
+            ) from None
+        if budget is not None:
+            saved["budget"] = budget
+        config = TrainConfig(**saved)
+        header, arrays = checkpoint.load(run_dir)
+        if header.get("kind") != "training":
+            raise checkpoint.CheckpointError(f"{run_dir} holds a weights-only checkpoint")
+        trainer = cls(config, run_dir, threads)
+        checkpoint.check_task(header, config.env_id, trainer.obs_dim, trainer.action_dim)
+        trainer._load_state(header, arrays)
+        return trainer
+
+    # -- the loop ------------------------------------------------------------------------------
+    def run(
+        self,
+        progress: Callable[[Counters, float], None] | None = None,
+        stop_after_cycles: int | None = None,
+    ) -> Counters:
+        """Train until the budget is spent (or `stop_after_cycles` more cycles, for tests).
+
+        Returns the counters; a SIGINT/SIGTERM checkpoints and returns early."""
+        c, cfg = self.counters, self.config
+        started, last_checkpoint = time.perf_counter(), time.perf_counter()
+        wall_at_start, cycles_at_start = c.wall_s, c.cycles
+        with _stop_on_signals() as stop_requested:
+            while c.sim_steps < cfg.total_budget:
+                if (
+                    stop_after_cycles is not None
+                    and c.cycles - cycles_at_start >= stop_after_cycles
+                ):
+                    break
+                self._cycle()
+                c.wall_s = wall_at_start + time.perf_counter() - started
+                if progress is not None:
+                    progress(c, (c.sim_steps) / max(c.wall_s, 1e-9))
+                due = c.cycles % cfg.checkpoint_every_cycles == 0 or (
+                    time.perf_counter() - last_checkpoint > 60 * cfg.checkpoint_every_minutes
+                )
+                if stop_requested():
+                    break
+                if due:
+                    self.save()
+                    last_checkpoint = time.perf_counter()
+        self.save()
+        self.draw_curve()
+        self.close()
+        return c
+
+    def _cycle(self) -> None:
+        """Algorithm 1 for one cycle: plan, execute T steps, store, learn."""
+        c, cfg = self.counters, self.config
+        data = self.env.unwrapped.data
+        plan = self.planner.plan(self.model.capture(data))
+        c.sim_steps += plan.sim_steps
+        c.cycles += 1
+        steps = max(1, plan.length // 2)
+        observations = []
+        executed = 0
+        episode_over = False
+        for t in range(steps):
+            observations.append(self.model.observation(self.model.capture(data)))
+            _, reward, terminated, _, _ = self.env.step(plan.actions[t])
+            if abs(reward - plan.rewards[t]) > 1e-9 * max(1.0, abs(reward)):
+                raise ForwardModelMismatchError(
+                    f"cycle {c.cycles}, step {t}: env reward {reward!r} != predicted "
+                    f"{plan.rewards[t]!r}; the forward model does not match this env"
+                )
+            executed += 1
+            c.executed_steps += 1
+            c.episode_length += 1
+            c.episode_return += float(reward)
+            if terminated or c.episode_length >= cfg.max_episode_steps:
+                episode_over = True
+                break
+        self.buffer.add(np.array(observations), plan.actions[:executed], plan.returns[:executed])
+        if episode_over:
+            self._end_episode()
+        else:
+            self.planner.advance(executed)
+        if len(self.buffer) >= cfg.replay_start:
+            self._learn()
+
+    def _learn(self) -> None:
+        cfg, c = self.config, self.counters
+        obs, actions, returns = self.buffer.sample(
+            self.batch_rng, cfg.updates_per_cycle, cfg.batch_size
+        )
+        self.params, self.opt_state, losses = train_steps(
+            self.optimizer, self.params, self.opt_state, obs, actions, returns
+        )
+        self.prior.update(self.params)
+        c.updates += cfg.updates_per_cycle
+        c.policy_loss, c.value_loss = float(losses["policy_loss"]), float(losses["value_loss"])
+
+    def _end_episode(self) -> None:
+        c = self.counters
+        c.episodes += 1
+        row = {
+            "sim_steps": c.sim_steps,
+            "executed_steps": c.executed_steps,
+            "wall_s": round(c.wall_s, 3),
+            "score": c.episode_return,
+            "episode": c.episodes,
+            "length": c.episode_length,
+            "policy_loss": c.policy_loss,
+            "value_loss": c.value_loss,
+            "sim_steps_per_s": round(c.sim_steps / max(c.wall_s, 1e-9), 1),
+        }
+        self._append_progress(row)
+        self._tensorboard(row)
+        self.last_score = c.episode_return
+        c.episode_return, c.episode_length = 0.0, 0
+        self.env.reset(seed=self.config.seed + c.episodes)
+        self.planner.reset()
+        if time.perf_counter() - self._curve_drawn > CURVE_EVERY_S:
+            self.draw_curve()
+
+    def draw_curve(self) -> None:
+        draw_curve(self.run_dir / "progress.csv", self.run_dir / "curve.png", self.config.env_id)
+        self._curve_drawn = time.perf_counter()
+
+    def _append_progress(self, row: dict[str, Any]) -> None:
+        line = io.StringIO()
+        csv.writer(line).writerow([row[k] for k in PROGRESS_COLUMNS])
+        with open(self.run_dir / "progress.csv", "a") as f:
+            f.write(line.getvalue())
+            f.flush()
+
+    def _tensorboard(self, row: dict[str, Any]) -> None:
+        if self._writer is None:
+            from tensorboardX import SummaryWriter
+
+            # purge_step drops events past the checkpoint after a resume
+            self._writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=row["sim_steps"])
+        for key in ("score", "length", "policy_loss", "value_loss", "sim_steps_per_s"):
+            if np.isfinite(row[key]):
+                self._writer.add_scalar(f"train/{key}", row[key], row["sim_steps"])
+        self._writer.flush()
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        self.model.close()
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def save(self) -> None:
+        """Write the whole training state to `run_dir/checkpoint.npz`, atomically."""
+        c = self.counters
+        state = self.model.capture(self.env.unwrapped.data)
+        arrays: dict[str, np.ndarray] = {
+            f"params/{k}": np.asarray(v) for k, v in self.params.items()
+        }
+        leaves = jax.tree_util.tree_leaves(self.opt_state)
+        arrays.update({f"opt/{i:03d}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
+        arrays.update(self.buffer.state())
+        warm, best = self.planner.warm_start()
+        arrays["planner/warm_start"] = np.zeros(0) if warm is None else warm
+        arrays["planner/best"] = np.zeros(0) if best is None else best
+        arrays["env/physics"] = state.physics
+        arrays["env/warmstart"] = state.warmstart
+        arrays.update({f"env/record/{k}": np.asarray(v) for k, v in state.record.items()})
+        header = {
+            "kind": "training",
+            "env_id": self.config.env_id,
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "config": dataclasses.asdict(self.config),
+            "counters": dataclasses.asdict(c),
+            "rng": {
+                "planner": checkpoint.rng_state(self.planner_rng),
+                "policy": checkpoint.rng_state(self.policy_rng),
+                "batch": checkpoint.rng_state(self.batch_rng),
+            },
+            "progress_rows": c.episodes,
+        }
+        checkpoint.save(self.run_dir / checkpoint.FILENAME, header, arrays)
+
+    def _load_state(self, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+        try:
+            self.params = {
+                k: jnp.asarray(v)
+                for k, v in checkpoint.params_from(arrays, self.obs_dim, self.action_dim).items()
+            }
+            leaves, treedef = jax.tree_util.tree_flatten(self.optimizer.init(self.params))
+            saved = [arrays[f"opt/{i:03d}"] for i in range(len(leaves))]
+            for fresh, old in zip(leaves, saved, strict=True):
+                if np.shape(fresh) != old.shape:
+                    raise checkpoint.CheckpointError("optimiser state does not match the networks")
+            self.opt_state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(v) for v in saved])
+            self.buffer.load(arrays)
+            self.counters = Counters(**header["counters"])
+            rngs = header["rng"]
+            self.planner_rng.bit_generator.state = checkpoint.restore_rng(
+                rngs["planner"]
+            ).bit_generator.state
+            self.policy_rng.bit_generator.state = checkpoint.restore_rng(
+                rngs["policy"]
+            ).bit_generator.state
+            self.batch_rng.bit_generator.state = checkpoint.restore_rng(
+                rngs["batch"]
+            ).bit_generator.state
+            warm, best = arrays["planner/warm_start"], arrays["planner/best"]
+            self.planner.set_warm_start(warm if warm.size else None, best if best.size else None)
+            record = {
+                k.removeprefix("env/record/"): v
+                for k, v in arrays.items()
+                if k.startswith("env/record/")
+            }
+            state = SimState(arrays["env/physics"], arrays["env/warmstart"], record)
+        except (KeyError, ValueError, TypeError) as exc:
+            if isinstance(exc, checkpoint.CheckpointError):
+                raise
+            raise checkpoint.CheckpointError(f"checkpoint is incomplete ({exc})") from None
+        self.prior.update(self.params)
+        # reset with the episode's seed (the wrappers need a reset), then restore its state
+        self.env.reset(seed=self.config.seed + self.counters.episodes)
+        self.model.restore(self.env.unwrapped.data, state)
+        _truncate_progress(self.run_dir / "progress.csv", int(header["progress_rows"]))
+
+
+def _truncate_progress(path: Path, rows: int) -> None:
+    """Keep the header and the first `rows` rows: drop rows written after the checkpoint and
+    any row torn by a kill."""
+    lines = path.read_text().splitlines(keepends=True) if path.exists() else []
+    header = ",".join(PROGRESS_COLUMNS) + "\n"
+    kept = [line for line in lines[1 : 1 + rows] if line.endswith("\n")]
+    atomic_write_bytes(path, (header + "".join(kept)).encode())
+
+
+def draw_curve(progress_csv: Path, out: Path, env_id: str) -> None:
+    """Episode score against simulator steps, written atomically as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(progress_csv.open()))
+    if not rows:
+        return
+    x = np.array([float(r["sim_steps"]) for r in rows])
+    y = np.array([float(r["score"]) for r in rows])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(x / 1e6, y, ".", alpha=0.35, label="episode score")
+    if len(y) >= 5:
+        window = max(5, len(y) // 20)
+        smooth = np.convolve(y, np.ones(window) / window, mode="valid")
+        ax.plot(x[window - 1 :] / 1e6, smooth, "-", label=f"mean of {window} episodes")
+    ax.set_xlabel("simulator steps spent planning (millions)")
+    ax.set_ylabel("training episode score (env reward units)")
+    ax.set_title(f"p-RHEA training on {env_id}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(out, buffer.getvalue())
