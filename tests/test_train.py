@@ -1,0 +1,156 @@
+"""Training: save/load round trips, resume equals uninterrupted, bad checkpoints, the CLI."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from prhea import checkpoint
+from prhea.train import PROGRESS_COLUMNS, Trainer, TrainConfig
+
+TINY = dict(
+    env_id="InvertedPendulum-v5",
+    budget=25_000,
+    replay_start=100,
+    buffer_size=500,
+    updates_per_cycle=5,
+    checkpoint_every_cycles=4,
+)
+
+
+def run_cli(*args, timeout=600):
+    return subprocess.run(
+        [sys.executable, "-m", "prhea.cli", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+def progress_rows(run_dir):
+    lines = (run_dir / "progress.csv").read_text().splitlines()
+    assert lines[0] == ",".join(PROGRESS_COLUMNS)
+    wall = PROGRESS_COLUMNS.index("wall_s")
+    speed = PROGRESS_COLUMNS.index("sim_steps_per_s")
+    return [[v for i, v in enumerate(r.split(",")) if i not in (wall, speed)] for r in lines[1:]]
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    config = TrainConfig(**TINY)
+    straight = Trainer.create(config, tmp_path / "straight", threads=2)
+    straight.run()
+    interrupted = Trainer.create(config, tmp_path / "stopped", threads=2)
+    interrupted.run(stop_after_cycles=9)  # stops mid-episode, past replay start
+    assert interrupted.counters.sim_steps < config.total_budget
+    resumed = Trainer.resume(tmp_path / "stopped", threads=1)
+    resumed.run()
+    assert resumed.counters.sim_steps == straight.counters.sim_steps
+    for name, value in straight.params.items():
+        np.testing.assert_array_equal(np.asarray(resumed.params[name]), np.asarray(value))
+    assert progress_rows(tmp_path / "stopped") == progress_rows(tmp_path / "straight")
+    assert (tmp_path / "straight" / "curve.png").stat().st_size > 0
+    assert list((tmp_path / "straight" / "tb").glob("events.out.tfevents.*"))
+
+
+def test_checkpoint_round_trips_bit_for_bit(tmp_path):
+    trainer = Trainer.create(TrainConfig(**TINY), tmp_path / "run", threads=1)
+    trainer.run(stop_after_cycles=12)
+    header, arrays = checkpoint.load(tmp_path / "run")
+    assert header["kind"] == "training" and header["env_id"] == "InvertedPendulum-v5"
+    checkpoint.save(tmp_path / "copy.npz", header, arrays)
+    header2, arrays2 = checkpoint.load(tmp_path / "copy.npz")
+    assert set(arrays2) == set(arrays)
+    for name in arrays:
+        np.testing.assert_array_equal(arrays2[name], arrays[name])
+        assert arrays2[name].dtype == arrays[name].dtype
+    assert header2["counters"] == header["counters"] and header2["rng"] == header["rng"]
+    resumed = Trainer.resume(tmp_path / "run", threads=1)
+    for name, value in trainer.params.items():
+        np.testing.assert_array_equal(np.asarray(resumed.params[name]), np.asarray(value))
+    assert len(resumed.buffer) == len(trainer.buffer)
+
+
+def test_bad_checkpoints_are_rejected(tmp_path):
+    trainer = Trainer.create(TrainConfig(**TINY), tmp_path / "run", threads=1)
+    trainer.run(stop_after_cycles=2)
+    good = (tmp_path / "run" / "checkpoint.npz").read_bytes()
+    cases = {
+        "truncated.npz": good[: len(good) // 2],
+        "corrupt.npz": good[:1000] + bytes(b ^ 0xFF for b in good[1000:1400]) + good[1400:],
+        "garbage.npz": b"not a checkpoint at all",
+    }
+    for name, payload in cases.items():
+        (tmp_path / name).write_bytes(payload)
+        with pytest.raises(checkpoint.CheckpointError):
+            checkpoint.load_params(tmp_path / name, "InvertedPendulum-v5", 4, 1)
+    with pytest.raises(checkpoint.CheckpointError, match="not 'Hopper-v5'"):
+        checkpoint.load_params(tmp_path / "run", "Hopper-v5", 11, 3)
+    # the CLI says so in one line, exit 2
+    for name in [*cases, "run"]:
+        result = run_cli(
+            "play", "Hopper-v5", "--algo", "prhea", "--checkpoint", str(tmp_path / name),
+            "--max-steps", "2",
+        )  # fmt: skip
+        assert result.returncode == 2, result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+        assert "Traceback" not in result.stderr
+
+
+def test_cli_train_then_play_with_the_learned_prior(tmp_path):
+    run = tmp_path / "run"
+    result = run_cli(
+        "train", "InvertedPendulum-v5", "--budget", "15000", "--replay-start", "100",
+        "--buffer-size", "500", "--updates-per-cycle", "5", "--out", str(run), "--no-progress",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    config = json.loads((run / "config.json").read_text())["config"]
+    assert config["budget"] == 15000 and config["generations"] == 5
+    result = run_cli(
+        "play", "InvertedPendulum-v5", "--algo", "prhea", "--checkpoint", str(run),
+        "--max-steps", "20", "--json",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["algo"] == "prhea" and report["generations"] == 5
+    assert report["episodes"][0]["length"] >= 1
+    # resuming a finished run with a larger budget continues it
+    result = run_cli("train", "--resume", str(run), "--budget", "20000", "--no-progress")
+    assert result.returncode == 0, result.stderr
+    header, _ = checkpoint.load(run)
+    assert header["counters"]["sim_steps"] >= 20000
+
+
+def test_sigterm_checkpoints_and_exits_0(tmp_path):
+    run = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "prhea.cli", "train", "InvertedPendulum-v5", "--budget",
+         "5000000", "--out", str(run), "--no-progress", "--checkpoint-every", "100000"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    while not (run / "progress.csv").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(3)
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 0, stderr
+    header, _ = checkpoint.load(run)
+    assert 0 < header["counters"]["sim_steps"] < 5_000_000
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["train", "Nope-v5"], "unknown environment"),
+        (["train"], "ENV_ID"),
+        (["train", "Hopper-v5", "--budget", "0"], "--budget"),
+        (["train", "--resume", "/nonexistent/run"], "config.json"),
+        (["play", "Hopper-v5", "--algo", "prhea"], "--checkpoint"),
+    ],
+)
+def test_train_bad_input(args, needle):
+    result = run_cli(*args)
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert needle in result.stderr
