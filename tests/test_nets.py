@@ -77,5 +77,7 @@ def test_numpy_inference_equals_jax():
     params["policy/b3"] = jnp.array([0.3, -0.1])
     obs = np.random.default_rng(1).standard_normal((7, 3))
     numpy_nets = nets.NumpyNets(params)
-    np.testing.assert_allclose(numpy_nets.policy_mean(obs), nets.policy_mean(params, obs), atol=1e-5)
+    np.testing.assert_allclose(
+        numpy_nets.policy_mean(obs), nets.policy_mean(params, obs), atol=1e-5
+    )
     np.testing.assert_allclose(numpy_nets.value(obs), nets.value(params, obs), atol=1e-5)

@@ -70,3 +70,20 @@ def test_help_explains_every_option(command):
     assert result.returncode == 0
     for option in ("--horizon", "--generations", "--threads", "--seed", "--json"):
         assert option in result.stdout
+
+
+def test_video_records_the_first_episode(tmp_path):
+    video = tmp_path / "ip.mp4"
+    result = run_cli(
+        "play", "InvertedPendulum-v5", "--horizon", "4", "--generations", "2",
+        "--max-steps", "6", "--video", str(video), "--json",
+    )  # fmt: skip
+    if result.returncode == 2 and "offscreen rendering failed" in result.stderr:
+        pytest.skip("no OpenGL backend on this machine: " + result.stderr.strip())
+    assert result.returncode == 0, result.stderr
+    import imageio.v3 as iio
+
+    frames = iio.imread(video)
+    steps = json.loads(result.stdout)["episodes"][0]["length"]
+    assert frames.shape[0] == steps + 1  # the reset frame and one per step
+    assert frames.std() > 1  # not a blank image

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from prhea import checkpoint
-from prhea.train import PROGRESS_COLUMNS, Trainer, TrainConfig
+from prhea.train import PROGRESS_COLUMNS, TrainConfig, Trainer
 
 TINY = dict(
     env_id="InvertedPendulum-v5",
@@ -31,9 +31,8 @@ def run_cli(*args, timeout=600):
 def progress_rows(run_dir):
     lines = (run_dir / "progress.csv").read_text().splitlines()
     assert lines[0] == ",".join(PROGRESS_COLUMNS)
-    wall = PROGRESS_COLUMNS.index("wall_s")
-    speed = PROGRESS_COLUMNS.index("sim_steps_per_s")
-    return [[v for i, v in enumerate(r.split(",")) if i not in (wall, speed)] for r in lines[1:]]
+    timing = {PROGRESS_COLUMNS.index(c) for c in ("wall_s", "sim_steps_per_s", "learn_s")}
+    return [[v for i, v in enumerate(r.split(",")) if i not in timing] for r in lines[1:]]
 
 
 def test_resume_equals_uninterrupted(tmp_path):
@@ -154,3 +153,26 @@ def test_train_bad_input(args, needle):
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert needle in result.stderr
+
+
+def test_the_documented_recipe_imports_foreign_weights(tmp_path):
+    """docs/checkpoint-format.md's code writes a checkpoint that prhea loads and plays."""
+    from pathlib import Path
+
+    doc = (Path(__file__).parents[1] / "docs" / "checkpoint-format.md").read_text()
+    code = doc.split("```python\n", 1)[1].split("```", 1)[0]
+    namespace = {}
+    exec(code, namespace)
+    rng = np.random.default_rng(0)
+    shapes = [(4, 128), (128,), (128, 128), (128,), (128, 1), (1,)]
+    policy = [rng.standard_normal(s) * 0.1 for s in shapes]
+    value = [rng.standard_normal(s) * 0.1 for s in shapes]
+    path = tmp_path / "imported.npz"
+    namespace["write_weights"](path, "InvertedPendulum-v5", policy, value, [-0.5])
+    params = checkpoint.load_params(path, "InvertedPendulum-v5", 4, 1)
+    np.testing.assert_array_equal(params["policy/w2"], policy[2].astype(np.float32))
+    result = run_cli(
+        "play", "InvertedPendulum-v5", "--algo", "prhea", "--checkpoint", str(path),
+        "--max-steps", "5", "--json",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr

@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import NoReturn
 
 import numpy as np
 
-from prhea.config import PlannerConfig
-from prhea.optim.cmaes import OPTIMIZERS
-from prhea.sim.mujoco import BACKENDS, make_env
+# Offscreen rendering (videos) needs a GL backend chosen before MuJoCo loads one.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from prhea.config import PlannerConfig  # noqa: E402
+from prhea.optim.cmaes import OPTIMIZERS  # noqa: E402
+from prhea.sim.mujoco import BACKENDS, make_env  # noqa: E402
 
 
 class UsageError(ValueError):
@@ -163,6 +167,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="write one .npz per episode (env_id, seed, actions, rewards) into DIR",
     )
     play.add_argument(
+        "--video",
+        type=Path,
+        metavar="FILE",
+        default=None,
+        help="record the first episode as an MP4 (offscreen MuJoCo rendering; MUJOCO_GL "
+        "defaults to egl)",
+    )
+    play.add_argument(
         "--json", action="store_true", help="print one JSON object on stdout and nothing else"
     )
     play.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -309,7 +321,7 @@ def _progress(total: int | None, desc: str, disable: bool):
 
 def cmd_play(args: argparse.Namespace) -> int:
     from prhea.planner import Planner
-    from prhea.play import play_episode, save_trajectory
+    from prhea.play import VideoRecorder, play_episode, save_trajectory
     from prhea.prior import LearnedPrior
     from prhea.sim.mujoco import make_forward_model
 
@@ -320,7 +332,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     if args.algo == "rhea" and args.checkpoint is not None:
         raise UsageError("--checkpoint is for --algo prhea")
     config = _planner_config(args)
-    env = make_env(args.env_id)
+    env = make_env(args.env_id, **({"render_mode": "rgb_array"} if args.video else {}))
     limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 1000
     max_steps = args.max_steps or limit
     model = make_forward_model(env, args.threads)
@@ -344,7 +356,12 @@ def cmd_play(args: argparse.Namespace) -> int:
                 bar.set_postfix(ret=f"{score:.1f}", sim_steps_s=f"{rate:.0f}", refresh=False)
                 bar.update(1)
 
-            episode = play_episode(env, planner, seed, max_steps, on_step)
+            recorder = VideoRecorder(env, args.video) if args.video and i == 0 else None
+            try:
+                episode = play_episode(env, planner, seed, max_steps, on_step, on_frame=recorder)
+            finally:
+                if recorder is not None:
+                    recorder.close(keep=sys.exc_info()[0] is None)
             bar.close()
             episodes.append(episode)
             if args.save_trajectories is not None:
@@ -441,7 +458,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(
         f"{'finished' if done else 'stopped; resume with --resume'} {trainer.run_dir}: "
         f"{counters.sim_steps} sim steps, {counters.episodes} episodes, "
-        f"{counters.wall_s:.0f} s",
+        f"{counters.wall_s:.0f} s ({counters.sim_steps / max(counters.wall_s, 1e-9):.0f} sim "
+        f"steps/s, learning {counters.learn_s / max(counters.wall_s, 1e-9):.1%} of the time)",
         file=sys.stderr,
     )
     print(trainer.run_dir)
@@ -483,7 +501,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     from prhea.checkpoint import CheckpointError
-    from prhea.play import ForwardModelMismatchError
+    from prhea.play import ForwardModelMismatchError, NoRenderingError
     from prhea.sim.mujoco import UnsupportedEnvError
 
     _quiet_mujoco_warnings()
@@ -491,7 +509,13 @@ def main(argv: list[str] | None = None) -> int:
     commands = {"play": cmd_play, "train": cmd_train, "bench": cmd_bench}
     try:
         return commands[args.command](args)
-    except (UnsupportedEnvError, UsageError, CheckpointError, FileExistsError) as exc:
+    except (
+        UnsupportedEnvError,
+        UsageError,
+        CheckpointError,
+        FileExistsError,
+        NoRenderingError,
+    ) as exc:
         print(f"prhea: error: {exc}", file=sys.stderr)
         return 2
     except ForwardModelMismatchError as exc:

@@ -61,13 +61,17 @@ def play_episode(
     max_steps: int,
     on_step: StepCallback | None = None,
     tolerance: float = 1e-9,
+    on_frame: Callable[[], None] | None = None,
 ) -> Episode:
     """Play one episode from `env.reset(seed=seed)`, planning every step.
 
-    `on_step(step, running_return, sim_steps, sim_steps_per_s)` is called after each step.
+    `on_step(step, running_return, sim_steps, sim_steps_per_s)` is called after each step;
+    `on_frame()` after the reset and after each step (to record a video).
     """
     env.reset(seed=seed)
     planner.reset()
+    if on_frame is not None:
+        on_frame()
     data = env.unwrapped.data
     actions, rewards = [], []
     sim_steps = 0
@@ -82,6 +86,8 @@ def play_episode(
                 "the forward model does not match this env"
             )
         planner.advance(1)
+        if on_frame is not None:
+            on_frame()
         actions.append(action)
         rewards.append(float(reward))
         sim_steps += plan.sim_steps
@@ -108,10 +114,18 @@ def atomic_write_bytes(path: Path, payload: bytes) -> None:
             f.write(payload)
             f.flush()
             os.fsync(f.fileno())
+        _default_mode(Path(tmp))
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _default_mode(path: Path) -> None:
+    """mkstemp makes files private (0600); give them the mode a plain open() would."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
 
 
 def save_trajectory(path: Path, env_id: str, episode: Episode) -> None:
@@ -142,3 +156,42 @@ def replay_return(path: Path) -> tuple[float, float]:
             break
     env.close()
     return total, float(rewards.sum())
+
+
+class NoRenderingError(RuntimeError):
+    """No OpenGL backend for offscreen rendering."""
+
+
+class VideoRecorder:
+    """Frames of `env.render()` into an MP4 file, written atomically when closed."""
+
+    def __init__(self, env: gym.Env, path: Path) -> None:
+        import imageio.v2 as imageio
+
+        self.env, self.path = env, Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".mp4"
+        )
+        os.close(fd)
+        self.tmp = Path(tmp)
+        fps = env.metadata.get("render_fps", 30)
+        self.writer = imageio.get_writer(self.tmp, fps=fps, codec="libx264", macro_block_size=8)
+
+    def __call__(self) -> None:
+        try:
+            frame = self.env.render()
+        except Exception as exc:  # the GL backends raise many kinds of errors
+            raise NoRenderingError(
+                f"offscreen rendering failed ({type(exc).__name__}: {exc}); set MUJOCO_GL=egl "
+                "(GPU or Mesa's libEGL) or MUJOCO_GL=osmesa"
+            ) from None
+        self.writer.append_data(frame)
+
+    def close(self, keep: bool = True) -> None:
+        self.writer.close()
+        if keep:
+            _default_mode(self.tmp)
+            os.replace(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)

@@ -52,6 +52,7 @@ PROGRESS_COLUMNS = (
     "policy_loss",
     "value_loss",
     "sim_steps_per_s",
+    "learn_s",
 )
 
 
@@ -131,6 +132,8 @@ class Counters:
     episode_return: float = 0.0
     episode_length: int = 0
     updates: int = 0
+    learn_s: float = 0.0
+    """Wall seconds spent in the network updates."""
     policy_loss: float = math.nan
     value_loss: float = math.nan
 
@@ -285,6 +288,7 @@ class Trainer:
 
     def _learn(self) -> None:
         cfg, c = self.config, self.counters
+        started = time.perf_counter()
         obs, actions, returns = self.buffer.sample(
             self.batch_rng, cfg.updates_per_cycle, cfg.batch_size
         )
@@ -294,6 +298,7 @@ class Trainer:
         self.prior.update(self.params)
         c.updates += cfg.updates_per_cycle
         c.policy_loss, c.value_loss = float(losses["policy_loss"]), float(losses["value_loss"])
+        c.learn_s += time.perf_counter() - started
 
     def _end_episode(self) -> None:
         c = self.counters
@@ -308,6 +313,7 @@ class Trainer:
             "policy_loss": c.policy_loss,
             "value_loss": c.value_loss,
             "sim_steps_per_s": round(c.sim_steps / max(c.wall_s, 1e-9), 1),
+            "learn_s": round(c.learn_s, 3),
         }
         self._append_progress(row)
         self._tensorboard(row)
