@@ -5,7 +5,7 @@
  * mj_rnePostConstraint (as Gymnasium does after every step), and copy the MjData fields the
  * task reads into one row of a record: [time, field 0, field 1, ...]. A sequence stops at its
  * first step whose record leaves one of the task's healthy ranges. Sequences are handed out
- * one at a time to nthread POSIX threads, each with its own mjData.
+ * one at a time to the threads of a persistent pool, each with its own mjData.
  *
  * No MuJoCo header is needed: the MuJoCo functions come in as pointers, looked up by the
  * caller in the libmujoco that the `mujoco` Python package has loaded, and the mjModel and
@@ -13,6 +13,7 @@
  */
 #include <pthread.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 #define MJ_STATE_TIME 1
@@ -48,18 +49,13 @@ typedef struct {
   const double *range_lo, *range_hi;
   const int32_t *range_closed;
   /* per thread: mjData*, and the addresses of its ctrl, qacc_warmstart and fields */
-  int32_t nthread;
+  int32_t nthread; /* unused by the pool, which has its own count */
   void *const *datas;         /* (nthread,) */
   double *const *ctrl_ptr;    /* (nthread,) */
   double *const *warm_ptr;    /* (nthread,) */
   double *const *field_ptr;   /* (nthread, nfields) */
   int32_t next;               /* next sequence to hand out */
 } prhea_job;
-
-typedef struct {
-  prhea_job *job;
-  int32_t worker;
-} prhea_worker;
 
 static int healthy(const prhea_job *j, const double *row) {
   for (int32_t r = 0; r < j->nranges; r++) {
@@ -71,13 +67,12 @@ static int healthy(const prhea_job *j, const double *row) {
   return 1;
 }
 
-static void *run_worker(void *arg) {
-  prhea_worker *w = (prhea_worker *)arg;
-  prhea_job *j = w->job;
-  void *d = j->datas[w->worker];
-  double *ctrl = j->ctrl_ptr[w->worker];
-  double *warm = j->warm_ptr[w->worker];
-  double *const *fields = j->field_ptr + (size_t)w->worker * j->nfields;
+/* One worker's share of a job: sequences handed out one at a time. */
+static void run_worker(prhea_job *j, int32_t worker) {
+  void *d = j->datas[worker];
+  double *ctrl = j->ctrl_ptr[worker];
+  double *warm = j->warm_ptr[worker];
+  double *const *fields = j->field_ptr + (size_t)worker * j->nfields;
   for (;;) {
     int32_t i = __atomic_fetch_add(&j->next, 1, __ATOMIC_RELAXED);
     if (i >= j->m) break;
@@ -102,29 +97,112 @@ static void *run_worker(void *arg) {
     j->get_state(j->model, d, j->physics_out + (size_t)i * j->nstate, j->state_spec);
     memcpy(j->warm_out + (size_t)i * j->nv, warm, sizeof(double) * j->nv);
   }
-  return NULL;
 }
 
-/* Run the job on j->nthread threads (the calling one included). Returns 0, or -1 if a
- * thread could not be started (the work is then finished by the threads that did start). */
-int prhea_simulate(prhea_job *j) {
+/* A persistent pool: nthread - 1 workers plus the calling thread. Between jobs the workers
+ * spin for a short while (the planner calls again within microseconds during closed-loop
+ * rollouts), then sleep on a condition variable. */
+#define SPIN_ITERATIONS 200000
+
+typedef struct prhea_pool prhea_pool;
+
+typedef struct {
+  prhea_pool *pool;
+  int32_t index;
+} prhea_worker;
+
+struct prhea_pool {
+  int32_t nthread;
   pthread_t threads[MAX_THREADS];
   prhea_worker workers[MAX_THREADS];
-  int32_t n = j->nthread < 1 ? 1 : (j->nthread > MAX_THREADS ? MAX_THREADS : j->nthread);
-  int32_t started = 1, status = 0;
-  j->next = 0;
-  for (int32_t w = 0; w < n; w++) {
-    workers[w].job = j;
-    workers[w].worker = w;
+  pthread_mutex_t mutex;
+  pthread_cond_t wake, done;
+  prhea_job *job;
+  uint64_t epoch;
+  int32_t busy;
+  int32_t stop;
+};
+
+static void *pool_thread(void *arg) {
+  prhea_worker *w = (prhea_worker *)arg;
+  prhea_pool *p = w->pool;
+  uint64_t seen = 0;
+  for (;;) {
+    uint64_t epoch = __atomic_load_n(&p->epoch, __ATOMIC_ACQUIRE);
+    for (int spin = 0; epoch == seen && spin < SPIN_ITERATIONS; spin++) {
+      if (__atomic_load_n(&p->stop, __ATOMIC_ACQUIRE)) return NULL;
+      epoch = __atomic_load_n(&p->epoch, __ATOMIC_ACQUIRE);
+    }
+    if (epoch == seen) {
+      pthread_mutex_lock(&p->mutex);
+      while (p->epoch == seen && !p->stop) pthread_cond_wait(&p->wake, &p->mutex);
+      epoch = p->epoch;
+      pthread_mutex_unlock(&p->mutex);
+    }
+    if (__atomic_load_n(&p->stop, __ATOMIC_ACQUIRE)) return NULL;
+    seen = epoch;
+    run_worker(__atomic_load_n(&p->job, __ATOMIC_ACQUIRE), w->index);
+    if (__atomic_sub_fetch(&p->busy, 1, __ATOMIC_ACQ_REL) == 0) {
+      pthread_mutex_lock(&p->mutex);
+      pthread_cond_signal(&p->done);
+      pthread_mutex_unlock(&p->mutex);
+    }
   }
-  for (int32_t w = 1; w < n; w++) {
-    if (pthread_create(&threads[w], NULL, run_worker, &workers[w]) != 0) {
-      status = -1;
+}
+
+/* A pool for jobs of nthread threads; NULL if no worker thread could be started. */
+prhea_pool *prhea_pool_create(int32_t nthread) {
+  prhea_pool *p = (prhea_pool *)calloc(1, sizeof(prhea_pool));
+  if (!p) return NULL;
+  p->nthread = nthread < 1 ? 1 : (nthread > MAX_THREADS ? MAX_THREADS : nthread);
+  pthread_mutex_init(&p->mutex, NULL);
+  pthread_cond_init(&p->wake, NULL);
+  pthread_cond_init(&p->done, NULL);
+  for (int32_t w = 1; w < p->nthread; w++) {
+    p->workers[w].pool = p;
+    p->workers[w].index = w;
+    if (pthread_create(&p->threads[w], NULL, pool_thread, &p->workers[w]) != 0) {
+      p->nthread = w; /* run with the workers that did start */
       break;
     }
-    started++;
   }
-  run_worker(&workers[0]);
-  for (int32_t w = 1; w < started; w++) pthread_join(threads[w], NULL);
-  return status;
+  return p;
+}
+
+void prhea_pool_destroy(prhea_pool *p) {
+  if (!p) return;
+  pthread_mutex_lock(&p->mutex);
+  __atomic_store_n(&p->stop, 1, __ATOMIC_RELEASE);
+  pthread_cond_broadcast(&p->wake);
+  pthread_mutex_unlock(&p->mutex);
+  for (int32_t w = 1; w < p->nthread; w++) pthread_join(p->threads[w], NULL);
+  pthread_mutex_destroy(&p->mutex);
+  pthread_cond_destroy(&p->wake);
+  pthread_cond_destroy(&p->done);
+  free(p);
+}
+
+/* Run the job on the pool's threads, the calling one included; returns the thread count.
+ * Not reentrant: one job at a time per pool. */
+int32_t prhea_pool_run(prhea_pool *p, prhea_job *j) {
+  j->next = 0;
+  int32_t helpers = p->nthread - 1;
+  __atomic_store_n(&p->job, j, __ATOMIC_RELEASE);
+  __atomic_store_n(&p->busy, helpers, __ATOMIC_RELEASE);
+  if (helpers > 0) {
+    __atomic_add_fetch(&p->epoch, 1, __ATOMIC_ACQ_REL);
+    pthread_mutex_lock(&p->mutex);
+    pthread_cond_broadcast(&p->wake);
+    pthread_mutex_unlock(&p->mutex);
+  }
+  run_worker(j, 0);
+  for (int spin = 0; __atomic_load_n(&p->busy, __ATOMIC_ACQUIRE) > 0 && spin < SPIN_ITERATIONS;
+       spin++) {
+  }
+  if (__atomic_load_n(&p->busy, __ATOMIC_ACQUIRE) > 0) {
+    pthread_mutex_lock(&p->mutex);
+    while (p->busy > 0) pthread_cond_wait(&p->done, &p->mutex);
+    pthread_mutex_unlock(&p->mutex);
+  }
+  return p->nthread;
 }

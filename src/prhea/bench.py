@@ -21,14 +21,17 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+from prhea.checkpoint import load_params
 from prhea.config import PlannerConfig
 from prhea.planner import Planner
+from prhea.prior import LearnedPrior
 from prhea.sim.mujoco import SimState, make_env, make_forward_model
 
 
 @dataclass(frozen=True)
 class BenchResult:
     env_id: str
+    algo: str
     threads: int
     horizon: int
     population_size: int
@@ -42,6 +45,7 @@ class BenchResult:
     def as_dict(self) -> dict:
         return {
             "env": self.env_id,
+            "algo": self.algo,
             "threads": self.threads,
             "horizon": self.horizon,
             "population_size": self.population_size,
@@ -114,14 +118,22 @@ def run_bench(
     seed: int = 0,
     backend: str = "auto",
     progress: Callable[[], None] | None = None,
+    checkpoint: str | None = None,
 ) -> BenchResult:
-    """Play `states` steps of a real RHEA episode, timing at each state one planning cycle,
-    the same number of raw-MuJoCo generations, and one Gymnasium-loop generation."""
+    """Play `states` steps of a real episode, timing at each state one planning cycle, the
+    same number of raw-MuJoCo generations, and one Gymnasium-loop generation.
+
+    With `checkpoint`, the planner is p-RHEA with that run's learned prior (generation 1 is
+    closed-loop policy rollouts), and the episode is a p-RHEA episode."""
     env = make_env(env_id)
     model = make_forward_model(env, threads, backend)
-    planner = Planner(
-        model, PlannerConfig(horizon=horizon, generations=generations), np.random.default_rng(seed)
-    )
+    rng = np.random.default_rng(seed)
+    prior = None
+    if checkpoint is not None:
+        params = load_params(checkpoint, env_id, model.obs_dim, model.action_dim)
+        prior = LearnedPrior(params, rng)
+    config = PlannerConfig(horizon=horizon, generations=generations)
+    planner = Planner(model, config, rng, prior)
     raw = RawMujoco(model.model, model.frame_skip, model.threads)
     loop_env = gym.make(env_id)
     loop_env.reset(seed=seed)
@@ -171,6 +183,7 @@ def run_bench(
     rate = {k: steps / seconds for k, (steps, seconds) in totals.items()}
     return BenchResult(
         env_id=env_id,
+        algo="rhea" if prior is None else "prhea",
         threads=model.threads,
         horizon=horizon,
         population_size=shape[0],

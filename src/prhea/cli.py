@@ -296,7 +296,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--horizon", type=_at_least(1), default=20, help="planning horizon H in env steps"
     )
     bench.add_argument(
-        "--generations", type=_at_least(1), default=20, help="generations per timed cycle"
+        "--generations",
+        type=_at_least(1),
+        default=None,
+        help="generations per timed cycle (default 20 for rhea, 5 with --checkpoint)",
+    )
+    bench.add_argument(
+        "--checkpoint",
+        metavar="PATH",
+        default=None,
+        help="time p-RHEA with this run's learned prior, on the states of a p-RHEA episode",
     )
     bench.add_argument(
         "--backend",
@@ -469,6 +478,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from prhea.bench import run_bench
 
+    if args.generations is None:
+        args.generations = 5 if args.checkpoint else 20
     bar = _progress(args.states, f"bench {args.env_id}", args.json)
     result = run_bench(
         args.env_id,
@@ -479,6 +490,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         seed=args.seed,
         backend=args.backend,
         progress=lambda: bar.update(1),
+        checkpoint=args.checkpoint,
     )
     bar.close()
     summary = result.as_dict()
@@ -486,7 +498,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
         return 0
     print(
-        f"{result.env_id}: H={result.horizon} NP={result.population_size} "
+        f"{result.env_id} {result.algo}: H={result.horizon} NP={result.population_size} "
         f"threads={result.threads}, {result.states} states x {result.generations} generations\n"
         f"  planner        {result.planner:10.0f} sim steps/s\n"
         f"  raw MuJoCo     {result.raw:10.0f} sim steps/s\n"

@@ -25,6 +25,7 @@ import copy
 import ctypes
 import itertools
 import os
+import weakref
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -381,6 +382,12 @@ class NativeModel(ForwardModel):
         self._warm_ptr = _addresses([native.field_address(d.qacc_warmstart) for d in self._datas])
         self._ranges = self._range_columns()
         self._job_template = self._job()
+        pool = kernel.pool_create(self.threads)
+        if not pool:
+            raise RuntimeError("the native kernel could not allocate its thread pool")
+        self._pool = pool
+        # The pool's threads end with this model, closed or not.
+        self._finalizer = weakref.finalize(self, kernel.pool_destroy, pool)
 
     def _range_columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The task's healthy ranges as (column, low, high, closed) of record columns."""
@@ -445,13 +452,15 @@ class NativeModel(ForwardModel):
         job.physics_in, job.warm_in = physics.ctypes.data, warmstart.ctypes.data
         job.ctrl, job.record, job.steps = control.ctypes.data, record.ctypes.data, steps.ctypes.data
         job.physics_out, job.warm_out = physics_out.ctypes.data, warm_out.ctypes.data
-        if self.kernel.simulate(ctypes.byref(job)) != 0:
-            raise RuntimeError("the native kernel could not start its threads")
+        self.kernel.pool_run(self._pool, ctypes.byref(job))
         rec = {
             name: record[:, :, start : start + size].reshape(m, k, *shape)
             for name, shape, start, size in self._layout
         }
         return (physics_out, warm_out), rec
+
+    def close(self) -> None:
+        self._finalizer()
 
 
 def _addresses(values: list[int]) -> ctypes.Array:

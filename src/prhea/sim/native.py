@@ -62,9 +62,15 @@ class Kernel:
     """The loaded kernel and the MuJoCo function pointers it needs."""
 
     def __init__(self, library: ctypes.CDLL, libmujoco: ctypes.CDLL) -> None:
-        self.simulate = library.prhea_simulate
-        self.simulate.argtypes = [ctypes.POINTER(Job)]
-        self.simulate.restype = ctypes.c_int
+        self.pool_create = library.prhea_pool_create
+        self.pool_create.argtypes = [ctypes.c_int32]
+        self.pool_create.restype = ctypes.c_void_p
+        self.pool_destroy = library.prhea_pool_destroy
+        self.pool_destroy.argtypes = [ctypes.c_void_p]
+        self.pool_destroy.restype = None
+        self.pool_run = library.prhea_pool_run
+        self.pool_run.argtypes = [ctypes.c_void_p, ctypes.POINTER(Job)]
+        self.pool_run.restype = ctypes.c_int32
 
         def address(name: str) -> int:
             return ctypes.cast(getattr(libmujoco, name), ctypes.c_void_p).value
