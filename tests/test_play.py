@@ -87,3 +87,16 @@ def test_video_records_the_first_episode(tmp_path):
     steps = json.loads(result.stdout)["episodes"][0]["length"]
     assert frames.shape[0] == steps + 1  # the reset frame and one per step
     assert frames.std() > 1  # not a blank image
+
+
+def test_pretrained_priors_ship_with_the_package():
+    result = run_cli(
+        "play", "Hopper-v5", "--algo", "prhea", "--checkpoint", "pretrained",
+        "--max-steps", "30", "--json",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    episode = json.loads(result.stdout)["episodes"][0]
+    assert episode["length"] == 30  # a trained hopper does not fall in its first 30 steps
+    assert episode["return"] > 30  # more than the healthy reward alone: it moves forward
+    missing = run_cli("play", "Ant-v5", "--algo", "prhea", "--checkpoint", "pretrained")
+    assert missing.returncode == 2 and "shipped: Hopper-v5" in missing.stderr

@@ -145,8 +145,24 @@ def save_weights(
     )
 
 
-def load_params(path: Path, env_id: str, obs_dim: int, action_dim: int) -> dict:
-    """Network weights from any prhea checkpoint (training or weights) for `env_id`."""
+PRETRAINED = "pretrained"
+
+
+def pretrained_path(env_id: str) -> Path:
+    """The weights shipped in the package for `env_id` (`--checkpoint pretrained`)."""
+    folder = Path(__file__).parent / "pretrained"
+    path = folder / f"{env_id}.npz"
+    if not path.exists():
+        shipped = ", ".join(sorted(p.stem for p in folder.glob("*.npz"))) or "none"
+        raise CheckpointError(f"no pretrained prior for {env_id}; shipped: {shipped}")
+    return path
+
+
+def load_params(path: Path | str, env_id: str, obs_dim: int, action_dim: int) -> dict:
+    """Network weights from any prhea checkpoint (training or weights) for `env_id`;
+    `path` "pretrained" means the weights shipped with prhea."""
+    if str(path) == PRETRAINED:
+        path = pretrained_path(env_id)
     header, arrays = load(path)
     check_task(header, env_id, obs_dim, action_dim)
     return params_from(arrays, obs_dim, action_dim)

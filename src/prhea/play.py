@@ -107,6 +107,7 @@ def play_episode(
 
 def atomic_write_bytes(path: Path, payload: bytes) -> None:
     """Write `payload` to `path` via a temporary file in the same folder and a rename."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
