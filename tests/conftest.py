@@ -2,17 +2,7 @@ import numpy as np
 import pytest
 
 from prhea.sim.mujoco import make_env
-
-PAPER_TASKS = (
-    "Ant-v5",
-    "HalfCheetah-v5",
-    "Hopper-v5",
-    "Humanoid-v5",
-    "InvertedPendulum-v5",
-    "InvertedDoublePendulum-v5",
-    "Swimmer-v5",
-    "Walker2d-v5",
-)
+from prhea.sim.tasks import PAPER_TASKS
 
 
 def reachable_env(env_id: str, seed: int, steps: int):

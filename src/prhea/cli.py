@@ -23,8 +23,26 @@ class UsageError(ValueError):
     """Options that do not go together."""
 
 
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Appends "(default: X)" to an option's help, unless X is None/False or already said."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        unset = action.default is None or action.default is False
+        if unset or action.default is argparse.SUPPRESS or "(default" in text:
+            return text
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return text + " (default: %(default)s)"
+        return text
+
+
 class _Parser(argparse.ArgumentParser):
-    """Bad arguments get one line on stderr and exit status 2, never a usage dump."""
+    """Bad arguments get one line on stderr and exit status 2, never a usage dump.
+    `--help` shows every option's default."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", _DefaultsFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")
@@ -103,7 +121,11 @@ def _add_planner_options(parser: argparse.ArgumentParser, generations: int | Non
         default="cmaes",
         help="sequence optimiser: prhea's own CMA-ES (fast) or pycma (reference)",
     )
-    group.add_argument(
+    _add_threads(group)
+
+
+def _add_threads(parser) -> None:
+    parser.add_argument(
         "--threads",
         type=_at_least(1),
         default=None,
@@ -213,12 +235,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="continue the run in RUN_DIR exactly where its checkpoint stopped",
     )
     train.add_argument(
-        "--threads",
-        type=_at_least(1),
-        default=None,
-        help="simulation threads (default: all cores available to this process)",
-    )
-    train.add_argument(
         "--checkpoint-every",
         type=_at_least(1),
         default=500,
@@ -232,30 +248,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="and at least every this many minutes",
     )
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    group = train.add_argument_group("p-RHEA hyperparameters (Table IV defaults)")
-    group.add_argument("--horizon", type=_at_least(1), default=20, help="planning horizon H")
-    group.add_argument(
-        "--generations", type=_at_least(1), default=5, help="CMA-ES generations NG per cycle"
-    )
-    group.add_argument(
-        "--population-size",
-        type=_at_least(2),
-        default=None,
-        help="population NP (default 4 + floor(3 ln D), D = H x action dim)",
-    )
-    group.add_argument("--gamma", type=_probability, default=0.99, help="discount factor")
-    group.add_argument(
-        "--reward-scale", type=_positive_float, default=0.1, help="reward scale c of the fitness"
-    )
-    group.add_argument(
-        "--sigma-scale",
-        type=_positive_float,
-        default=0.3,
-        help="CMA-ES initial step size as a fraction of each action's range",
-    )
-    group.add_argument(
-        "--optimizer", choices=sorted(OPTIMIZERS), default="cmaes", help="sequence optimiser"
-    )
+    _add_planner_options(train, generations=5)
+    group = train.add_argument_group("learning (Table IV defaults)")
     group.add_argument(
         "--buffer-size", type=_at_least(1), default=20_000, help="replay buffer size V"
     )
@@ -313,14 +307,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--backend",
         choices=BACKENDS,
         default="auto",
-        help="forward model: auto (fastest exact), rollout, threads or env-copy",
+        help="forward model: auto (fastest exact), native, threads or env-copy",
     )
-    bench.add_argument(
-        "--threads",
-        type=_at_least(1),
-        default=None,
-        help="simulation threads (default: all cores available to this process)",
-    )
+    _add_threads(bench)
     return parser
 
 
