@@ -164,8 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--algo",
         choices=["rhea", "prhea"],
         default="rhea",
-        help="rhea: CMA-ES alone (defaults H=20, NG=20); prhea: with the learned policy and "
-        "value of --checkpoint (defaults H=20, NG=5)",
+        help="rhea: CMA-ES alone, H=20 and NG=20 unless set; prhea: with the learned policy "
+        "and value of --checkpoint, H=20 and NG=5 unless set",
     )
     play.add_argument(
         "--checkpoint",
