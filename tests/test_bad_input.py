@@ -25,6 +25,11 @@ def run_cli(*args):
         (["play", "Hopper-v5", "--generations", "abc"], "--generations"),
         (["bench", "NoSuchEnv-v5"], "unknown environment"),
         (["fly"], "invalid choice"),
+        (["play", "foo:bar-v0"], "unknown environment"),
+        (["play", "Hopper-v3"], "unknown environment"),  # gymnasium's message spans lines
+        (["play", "Hopper-v5", "--sigma-scale", "inf"], "--sigma-scale"),
+        (["play", "Hopper-v5", "--threads", "100000"], "--threads"),
+        (["play", "Hopper-v5", "--video", "/proc/no/such/dir/v.mp4"], "/proc/no"),
     ],
 )
 def test_cli_bad_input_is_one_line_and_exit_2(args, needle):

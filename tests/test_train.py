@@ -145,6 +145,7 @@ def test_sigterm_checkpoints_and_exits_0(tmp_path):
         (["train"], "ENV_ID"),
         (["train", "Hopper-v5", "--budget", "0"], "--budget"),
         (["train", "--resume", "/nonexistent/run"], "config.json"),
+        (["train", "Hopper-v5", "--out", "/proc/no/such/run", "--budget", "100"], "/proc/no"),
         (["play", "Hopper-v5", "--algo", "prhea"], "--checkpoint"),
     ],
 )
@@ -176,3 +177,17 @@ def test_the_documented_recipe_imports_foreign_weights(tmp_path):
         "--max-steps", "5", "--json",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
+
+
+def test_resume_rejects_a_bad_config_and_a_closed_model_refuses_to_run(tmp_path):
+    trainer = Trainer.create(TrainConfig(**TINY), tmp_path / "run", threads=1)
+    trainer.run(stop_after_cycles=1)
+    with pytest.raises(RuntimeError, match="closed"):
+        trainer.model.simulate(
+            trainer.model.capture(trainer.env.unwrapped.data), np.zeros((1, 2, 1))
+        )
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    config["config"]["horizon"] = 0
+    (tmp_path / "run" / "config.json").write_text(json.dumps(config))
+    with pytest.raises(checkpoint.CheckpointError, match="invalid"):
+        Trainer.resume(tmp_path / "run")

@@ -135,8 +135,10 @@ static void *pool_thread(void *arg) {
     }
     if (epoch == seen) {
       pthread_mutex_lock(&p->mutex);
-      while (p->epoch == seen && !p->stop) pthread_cond_wait(&p->wake, &p->mutex);
-      epoch = p->epoch;
+      while (__atomic_load_n(&p->epoch, __ATOMIC_ACQUIRE) == seen &&
+             !__atomic_load_n(&p->stop, __ATOMIC_ACQUIRE))
+        pthread_cond_wait(&p->wake, &p->mutex);
+      epoch = __atomic_load_n(&p->epoch, __ATOMIC_ACQUIRE);
       pthread_mutex_unlock(&p->mutex);
     }
     if (__atomic_load_n(&p->stop, __ATOMIC_ACQUIRE)) return NULL;
@@ -150,7 +152,8 @@ static void *pool_thread(void *arg) {
   }
 }
 
-/* A pool for jobs of nthread threads; NULL if no worker thread could be started. */
+/* A pool for jobs of nthread threads (fewer if some cannot be started); NULL if out of
+ * memory. */
 prhea_pool *prhea_pool_create(int32_t nthread) {
   prhea_pool *p = (prhea_pool *)calloc(1, sizeof(prhea_pool));
   if (!p) return NULL;
@@ -201,7 +204,7 @@ int32_t prhea_pool_run(prhea_pool *p, prhea_job *j) {
   }
   if (__atomic_load_n(&p->busy, __ATOMIC_ACQUIRE) > 0) {
     pthread_mutex_lock(&p->mutex);
-    while (p->busy > 0) pthread_cond_wait(&p->done, &p->mutex);
+    while (__atomic_load_n(&p->busy, __ATOMIC_ACQUIRE) > 0) pthread_cond_wait(&p->done, &p->mutex);
     pthread_mutex_unlock(&p->mutex);
   }
   return p->nthread;

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -16,7 +17,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from prhea.config import PlannerConfig  # noqa: E402
 from prhea.optim.cmaes import OPTIMIZERS  # noqa: E402
-from prhea.sim.mujoco import BACKENDS, make_env  # noqa: E402
+from prhea.sim.mujoco import BACKENDS, MAX_THREADS, make_env  # noqa: E402
 
 
 class UsageError(ValueError):
@@ -48,14 +49,15 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def _at_least(minimum: int):
+def _at_least(minimum: int, maximum: int | None = None):
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        if value < minimum or (maximum is not None and value > maximum):
+            bound = f"between {minimum} and {maximum}" if maximum else f">= {minimum}"
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {value}")
         return value
 
     parse.__name__ = f"integer >= {minimum}"
@@ -77,8 +79,8 @@ def _positive_float(text: str) -> float:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    if not 0 < value < math.inf:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {value}")
     return value
 
 
@@ -127,7 +129,7 @@ def _add_planner_options(parser: argparse.ArgumentParser, generations: int | Non
 def _add_threads(parser) -> None:
     parser.add_argument(
         "--threads",
-        type=_at_least(1),
+        type=_at_least(1, MAX_THREADS),
         default=None,
         help="simulation threads (default: all cores available to this process)",
     )
@@ -518,15 +520,20 @@ def main(argv: list[str] | None = None) -> int:
         CheckpointError,
         FileExistsError,
         NoRenderingError,
+        OSError,  # unwritable or missing paths given on the command line
     ) as exc:
-        print(f"prhea: error: {exc}", file=sys.stderr)
+        print(f"prhea: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except ForwardModelMismatchError as exc:
-        print(f"prhea: error: {exc}", file=sys.stderr)
+        print(f"prhea: error: {_one_line(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("prhea: interrupted; finished episodes were saved", file=sys.stderr)
         return 130
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
 
 
 def _quiet_mujoco_warnings() -> None:

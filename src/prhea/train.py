@@ -21,6 +21,7 @@ import json
 import math
 import signal
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -38,7 +39,7 @@ from prhea.nets import LearnConfig, init_params, make_optimizer, train_steps
 from prhea.planner import Planner
 from prhea.play import ForwardModelMismatchError, atomic_write_bytes
 from prhea.prior import LearnedPrior
-from prhea.sim.mujoco import SimState, make_env, make_forward_model
+from prhea.sim.mujoco import EnvCopyModel, SimState, make_env, make_forward_model
 
 CURVE_EVERY_S = 30.0  # redraw curve.png at most this often (and when the run stops)
 
@@ -188,8 +189,7 @@ class Trainer:
             raise FileExistsError(f"{run_dir} already holds a run; use --resume {run_dir}")
         trainer = cls(config, run_dir, threads)
         run_dir.mkdir(parents=True, exist_ok=True)
-        payload = {"config": dataclasses.asdict(config), "versions": checkpoint.versions()}
-        atomic_write_bytes(run_dir / "config.json", json.dumps(payload, indent=2).encode())
+        trainer._write_config()
         atomic_write_bytes(run_dir / "progress.csv", (",".join(PROGRESS_COLUMNS) + "\n").encode())
         trainer.env.reset(seed=config.seed)
         return trainer
@@ -207,14 +207,35 @@ class Trainer:
             ) from None
         if budget is not None:
             saved["budget"] = budget
-        config = TrainConfig(**saved)
+        try:
+            config = TrainConfig(**saved)
+        except (TypeError, ValueError) as exc:
+            raise checkpoint.CheckpointError(f"{run_dir}/config.json is invalid ({exc})") from None
         header, arrays = checkpoint.load(run_dir)
         if header.get("kind") != "training":
             raise checkpoint.CheckpointError(f"{run_dir} holds a weights-only checkpoint")
+        if header.get("versions", {}).get("mujoco") != checkpoint.versions()["mujoco"]:
+            warnings.warn(
+                f"{run_dir} was written with MuJoCo {header.get('versions', {}).get('mujoco')}; "
+                "the resumed run will not repeat an uninterrupted one exactly",
+                stacklevel=2,
+            )
         trainer = cls(config, run_dir, threads)
+        if isinstance(trainer.model, EnvCopyModel):
+            trainer.close()
+            raise checkpoint.CheckpointError(
+                f"{config.env_id} is not one of the 8 native tasks: its env state cannot be "
+                "restored exactly, so its runs cannot be resumed"
+            )
         checkpoint.check_task(header, config.env_id, trainer.obs_dim, trainer.action_dim)
         trainer._load_state(header, arrays)
+        if budget is not None:  # the next plain --resume keeps the new budget
+            trainer._write_config()
         return trainer
+
+    def _write_config(self) -> None:
+        payload = {"config": dataclasses.asdict(self.config), "versions": checkpoint.versions()}
+        atomic_write_bytes(self.run_dir / "config.json", json.dumps(payload, indent=2).encode())
 
     # -- the loop ------------------------------------------------------------------------------
     def run(
@@ -417,15 +438,18 @@ class Trainer:
                 if k.startswith("env/record/")
             }
             state = SimState(arrays["env/physics"], arrays["env/warmstart"], record)
+            # reset with the episode's seed (the wrappers need a reset), then restore its state
+            self.env.reset(seed=self.config.seed + self.counters.episodes)
+            self.model.restore(self.env.unwrapped.data, state)
+            rows = int(header["progress_rows"])
         except (KeyError, ValueError, TypeError) as exc:
             if isinstance(exc, checkpoint.CheckpointError):
                 raise
-            raise checkpoint.CheckpointError(f"checkpoint is incomplete ({exc})") from None
+            raise checkpoint.CheckpointError(
+                f"checkpoint does not fit this env or is incomplete ({exc})"
+            ) from None
         self.prior.update(self.params)
-        # reset with the episode's seed (the wrappers need a reset), then restore its state
-        self.env.reset(seed=self.config.seed + self.counters.episodes)
-        self.model.restore(self.env.unwrapped.data, state)
-        _truncate_progress(self.run_dir / "progress.csv", int(header["progress_rows"]))
+        _truncate_progress(self.run_dir / "progress.csv", rows)
 
 
 def _truncate_progress(path: Path, rows: int) -> None:

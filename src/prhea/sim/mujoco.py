@@ -5,12 +5,12 @@ env steps (each env step is `frame_skip` MuJoCo steps) and returns, per sequence
 reward the env's `step()` would give, the terminal flag, and observations where asked.
 
 Three backends share one driver loop (`ForwardModel._run`):
-- `RolloutModel`: tasks whose step reads only qpos/qvel (Hopper, Walker2d, HalfCheetah,
-  Swimmer, InvertedPendulum). One `mujoco.rollout` call on a persistent native thread pool
-  simulates the whole batch; rewards are computed vectorised from the returned states.
-- `ThreadedModel`: tasks that read derived quantities (Ant and Humanoid read `cfrc_ext`, which
-  needs `mj_rnePostConstraint`; InvertedDoublePendulum reads `site_xpos` and
-  `qfrc_constraint`). Python threads call `mj_step`, which releases the GIL, one MjData each.
+- `NativeModel`: the 8 paper tasks. A C kernel (`prhea/_native.c`) steps whole batches on a
+  persistent thread pool, one MjData per thread, and stops each sequence at its first step
+  outside the task's healthy ranges; rewards are computed vectorised from the recorded
+  fields.
+- `ThreadedModel`: the same tasks where the kernel is not built. Python threads call
+  `mj_step`, which releases the GIL, one MjData each.
 - `EnvCopyModel`: any other Gymnasium `MujocoEnv` (custom XML or class): exact but slower; it
   calls the env's own `step` on per-thread copies of the env, restored with `mj_copyData`.
 
@@ -25,6 +25,7 @@ import copy
 import ctypes
 import itertools
 import os
+import warnings
 import weakref
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -40,6 +41,7 @@ from prhea.sim import native
 from prhea.sim.tasks import PAPER_TASKS, Field, Record, Task, native_task
 
 FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
+MAX_THREADS = 256  # the native kernel's limit
 MJ_MAXVAL = 1e10  # MuJoCo's mjMAXVAL: larger qpos/qvel/qacc values make it reset the data
 
 
@@ -55,10 +57,19 @@ SUPPORTED = (
 
 def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     """`gymnasium.make(env_id)`, with one clear error for ids that prhea cannot plan on."""
-    try:
-        env = gym.make(env_id, **kwargs)
-    except gym.error.Error as exc:
-        raise UnsupportedEnvError(f"unknown environment {env_id!r} ({exc}); {SUPPORTED}") from None
+    # Gymnasium's own warnings (e.g. "out of date") are passed on only if the env is made:
+    # a failure gets one line.
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            env = gym.make(env_id, **kwargs)
+        except (gym.error.Error, ImportError) as exc:
+            message = " ".join(str(exc).split())
+            raise UnsupportedEnvError(
+                f"unknown environment {env_id!r} ({message}); {SUPPORTED}"
+            ) from None
+    for warning in caught:
+        warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
     if not isinstance(env.unwrapped, MujocoEnv):
         env.close()
         raise UnsupportedEnvError(f"{env_id!r} has no MuJoCo state; {SUPPORTED}")
@@ -116,8 +127,8 @@ class ForwardModel:
     """Batched, exact simulation of one Gymnasium MuJoCo env (see the module docstring)."""
 
     def __init__(self, env: gym.Env, task: Task, threads: int | None = None) -> None:
-        if threads is not None and threads < 1:
-            raise ValueError(f"threads must be >= 1, got {threads}")
+        if threads is not None and not 1 <= threads <= MAX_THREADS:
+            raise ValueError(f"threads must be between 1 and {MAX_THREADS}, got {threads}")
         self.env = env.unwrapped
         self.task = task
         self.model = self.env.model
@@ -452,6 +463,8 @@ class NativeModel(ForwardModel):
         job.physics_in, job.warm_in = physics.ctypes.data, warmstart.ctypes.data
         job.ctrl, job.record, job.steps = control.ctypes.data, record.ctypes.data, steps.ctypes.data
         job.physics_out, job.warm_out = physics_out.ctypes.data, warm_out.ctypes.data
+        if self._pool is None:
+            raise RuntimeError("this forward model was closed")
         self.kernel.pool_run(self._pool, ctypes.byref(job))
         rec = {
             name: record[:, :, start : start + size].reshape(m, k, *shape)
@@ -461,6 +474,7 @@ class NativeModel(ForwardModel):
 
     def close(self) -> None:
         self._finalizer()
+        self._pool = None
 
 
 def _addresses(values: list[int]) -> ctypes.Array:

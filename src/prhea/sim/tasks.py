@@ -133,7 +133,7 @@ class Hopper(Task):
         self.ctrl_weight = env._ctrl_cost_weight
         self.healthy_reward = env._healthy_reward
         self.terminates = env._terminate_when_unhealthy
-        self.skip = int(env._exclude_current_positions_from_observation)
+        self.skip = int(bool(env._exclude_current_positions_from_observation))
         # state_vector()[2:] is qpos[2:] followed by qvel
         low, high = env._healthy_state_range
         self.ranges = (
@@ -161,7 +161,7 @@ class Walker2d(Hopper):
         self.ctrl_weight = env._ctrl_cost_weight
         self.healthy_reward = env._healthy_reward
         self.terminates = env._terminate_when_unhealthy
-        self.skip = int(env._exclude_current_positions_from_observation)
+        self.skip = int(bool(env._exclude_current_positions_from_observation))
         self.ranges = (
             Range("qpos", 1, *env._healthy_z_range),
             Range("qpos", 2, *env._healthy_angle_range),
@@ -175,7 +175,7 @@ class HalfCheetah(Task):
         super().__init__(env)
         self.forward_weight = env._forward_reward_weight
         self.ctrl_weight = env._ctrl_cost_weight
-        self.skip = int(env._exclude_current_positions_from_observation)
+        self.skip = int(bool(env._exclude_current_positions_from_observation))
 
     def reward(self, rec: Record, before: np.ndarray, actions: np.ndarray) -> np.ndarray:
         forward = self.forward_weight * self.forward_velocity(rec, before)
@@ -190,7 +190,7 @@ class Swimmer(HalfCheetah):
 
     def __init__(self, env: SwimmerEnv) -> None:
         super().__init__(env)
-        self.skip = 2 * int(env._exclude_current_positions_from_observation)
+        self.skip = 2 * int(bool(env._exclude_current_positions_from_observation))
 
     def position(self, rec: Record) -> np.ndarray:
         return rec["qpos"][..., 0:2]
@@ -264,7 +264,7 @@ class Ant(Task):
             Range("qpos", 2, *env._healthy_z_range, closed=True),
         )
         self.force_range = env._contact_force_range
-        self.skip = 2 * int(env._exclude_current_positions_from_observation)
+        self.skip = 2 * int(bool(env._exclude_current_positions_from_observation))
         self.include_cfrc_ext = env._include_cfrc_ext_in_observation
         main_body = env.data.body(env._main_body).id
         self.fields = (
@@ -314,13 +314,14 @@ class Humanoid(Task):
         self.healthy_reward = env._healthy_reward
         self.terminates = env._terminate_when_unhealthy
         self.ranges = (Range("qpos", 2, *env._healthy_z_range),)
-        self.skip = 2 * int(env._exclude_current_positions_from_observation)
+        self.skip = 2 * int(bool(env._exclude_current_positions_from_observation))
         self.body_mass = np.array(env.model.body_mass)
+        # Gymnasium tests these flags with `is True`
         self.include = (
-            ("cinert", env._include_cinert_in_observation),
-            ("cvel", env._include_cvel_in_observation),
-            ("qfrc_actuator", env._include_qfrc_actuator_in_observation),
-            ("cfrc_ext", env._include_cfrc_ext_in_observation),
+            ("cinert", env._include_cinert_in_observation is True),
+            ("cvel", env._include_cvel_in_observation is True),
+            ("qfrc_actuator", env._include_qfrc_actuator_in_observation is True),
+            ("cfrc_ext", env._include_cfrc_ext_in_observation is True),
         )
 
     def position(self, rec: Record) -> np.ndarray:
