@@ -277,6 +277,39 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-episode-steps", type=_at_least(1), default=1000, help="episode length limit"
     )
 
+    experiment = sub.add_parser(
+        "experiment",
+        help="run a grid of tasks x algorithms x seeds (train and play)",
+        description="Run every job of a grid file (see examples/): p-RHEA jobs train, then "
+        "every job plays its evaluation episodes. Finished jobs are skipped on a rerun and "
+        "interrupted trainings resume. Jobs run in a local process pool; the cores are split "
+        "between the concurrent jobs.",
+    )
+    experiment.add_argument("grid", type=Path, help="grid file (TOML), e.g. examples/small.toml")
+    experiment.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="experiment directory (default experiments/<grid name>)",
+    )
+    experiment.add_argument(
+        "--workers",
+        type=_at_least(1, MAX_THREADS),
+        default=None,
+        help="jobs at a time (default: one per core)",
+    )
+    experiment.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    report = sub.add_parser(
+        "report",
+        help="write tables.md and curves.png for an experiment directory",
+        description="Write Table I/II-style tables (mean +- std over all evaluation episodes "
+        "of all seeds, the paper's number beside each cell) and Figure 2-style training "
+        "curves into the experiment directory.",
+    )
+    report.add_argument("experiment", type=Path, help="an experiment directory")
+
     bench = sub.add_parser(
         "bench",
         help="measure planner, raw MuJoCo and Gymnasium-loop throughput",
@@ -468,6 +501,37 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from prhea.experiment import load_grid, run_experiment
+
+    grid = load_grid(args.grid)
+    for task in grid.tasks:
+        make_env(task).close()  # unknown ids fail here, before any job starts
+    out = args.out or Path("experiments") / grid.name
+    bar = _progress(None, f"experiment {grid.name}", args.no_progress)
+    bar.unit = "job"
+
+    def progress(done: int, running: int, total: int, eta: float) -> None:
+        bar.total = total
+        left = "?" if math.isnan(eta) else f"{eta / 60:.1f} min"
+        bar.set_postfix(running=running, left=left, refresh=False)
+        bar.update(done - bar.n)
+
+    results = run_experiment(grid, out, args.workers, progress)
+    bar.close()
+    print(f"{len(results)} jobs finished in {out}; next: prhea report {out}", file=sys.stderr)
+    print(out)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from prhea.report import write_report
+
+    for path in write_report(args.experiment):
+        print(path)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from prhea.bench import run_bench
 
@@ -506,12 +570,20 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     from prhea.checkpoint import CheckpointError
+    from prhea.experiment import ExperimentError
     from prhea.play import ForwardModelMismatchError, NoRenderingError
+    from prhea.report import ReportError
     from prhea.sim.mujoco import UnsupportedEnvError
 
     _quiet_mujoco_warnings()
     args = build_parser().parse_args(argv)
-    commands = {"play": cmd_play, "train": cmd_train, "bench": cmd_bench}
+    commands = {
+        "play": cmd_play,
+        "train": cmd_train,
+        "experiment": cmd_experiment,
+        "report": cmd_report,
+        "bench": cmd_bench,
+    }
     try:
         return commands[args.command](args)
     except (
@@ -521,6 +593,8 @@ def main(argv: list[str] | None = None) -> int:
         FileExistsError,
         NoRenderingError,
         OSError,  # unwritable or missing paths given on the command line
+        ExperimentError,
+        ReportError,
     ) as exc:
         print(f"prhea: error: {_one_line(exc)}", file=sys.stderr)
         return 2

@@ -1,0 +1,231 @@
+"""Experiment grids: tasks x algorithms x seeds, each job trains (p-RHEA) and/or plays.
+
+A grid comes from a TOML file (see `examples/`). Every job writes its own directory under
+the experiment directory: `train/` (a training run, for p-RHEA) and `results.json` (the
+real-play episodes). A job with `results.json` is finished and is skipped on a rerun; an
+interrupted training run is resumed (`prhea.train`). Jobs run in a local process pool, and
+the machine's cores are split between the concurrent jobs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import time
+import tomllib
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from prhea.play import atomic_write_bytes
+from prhea.sim.mujoco import default_threads
+
+
+class ExperimentError(ValueError):
+    """A grid file that cannot be run; the message says what is wrong."""
+
+
+class JobInterruptedError(RuntimeError):
+    """A job's training was stopped (signal) before its budget; a rerun resumes it."""
+
+
+@dataclass(frozen=True)
+class Algo:
+    """One column of the paper's tables: RHEA with a horizon, or p-RHEA (trained first)."""
+
+    name: str
+    kind: str  # "rhea" or "prhea"
+    horizon: int = 20
+    generations: int = 20
+    budget: dict[str, int] = field(default_factory=dict)
+    """p-RHEA training budget per task id; a task not listed gets the paper's."""
+
+
+@dataclass(frozen=True)
+class Grid:
+    name: str
+    tasks: tuple[str, ...]
+    algos: tuple[Algo, ...]
+    seeds: tuple[int, ...]
+    episodes: int
+    max_steps: int | None = None
+
+
+@dataclass(frozen=True)
+class Job:
+    task: str
+    algo: Algo
+    seed: int
+    episodes: int
+    max_steps: int | None
+
+    @property
+    def key(self) -> str:
+        return f"{self.task}/{self.algo.name}/seed{self.seed}"
+
+
+def load_grid(path: Path) -> Grid:
+    """Parse a grid file; every defect is an `ExperimentError` naming the file."""
+    try:
+        raw = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ExperimentError(f"cannot read grid {path}: {exc}") from None
+    try:
+        algos = tuple(
+            Algo(
+                name=str(a["name"]),
+                kind=str(a["algo"]),
+                horizon=int(a.get("horizon", 20)),
+                generations=int(a.get("generations", 5 if a["algo"] == "prhea" else 20)),
+                budget={str(k): int(v) for k, v in a.get("budget", {}).items()},
+            )
+            for a in raw["algos"]
+        )
+        grid = Grid(
+            name=str(raw.get("name", Path(path).stem)),
+            tasks=tuple(str(t) for t in raw["tasks"]),
+            algos=algos,
+            seeds=tuple(int(s) for s in raw["seeds"]),
+            episodes=int(raw.get("episodes", 10)),
+            max_steps=int(raw["max_steps"]) if "max_steps" in raw else None,
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ExperimentError(f"grid {path} is malformed ({type(exc).__name__}: {exc})") from None
+    for algo in grid.algos:
+        if algo.kind not in ("rhea", "prhea"):
+            raise ExperimentError(f"grid {path}: algo {algo.name!r} must be rhea or prhea")
+        if algo.horizon < 1 or algo.generations < 1:
+            raise ExperimentError(
+                f"grid {path}: algo {algo.name!r} needs horizon, generations >= 1"
+            )
+    if not grid.tasks or not grid.algos or not grid.seeds or grid.episodes < 1:
+        raise ExperimentError(f"grid {path} needs tasks, algos, seeds and episodes >= 1")
+    return grid
+
+
+def jobs_of(grid: Grid) -> list[Job]:
+    return [
+        Job(task, algo, seed, grid.episodes, grid.max_steps)
+        for task in grid.tasks
+        for algo in grid.algos
+        for seed in grid.seeds
+    ]
+
+
+def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
+    """Train (p-RHEA) and play one job in `out`; returns and writes `results.json`."""
+    from prhea.checkpoint import load_params
+    from prhea.config import PlannerConfig
+    from prhea.planner import Planner
+    from prhea.play import play_episode
+    from prhea.prior import LearnedPrior
+    from prhea.sim.mujoco import make_env, make_forward_model
+    from prhea.train import TrainConfig, Trainer
+
+    started = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    run_dir = out / "train"
+    if job.algo.kind == "prhea":
+        if (run_dir / "checkpoint.npz").exists():
+            trainer = Trainer.resume(run_dir, threads)
+        else:
+            budget = job.algo.budget.get(job.task, 0)
+            config = TrainConfig(env_id=job.task, seed=job.seed, budget=budget)
+            trainer = Trainer.create(config, run_dir, threads)
+        counters = trainer.run()
+        if counters.sim_steps < trainer.config.total_budget:
+            raise JobInterruptedError(f"{job.key}: training stopped; rerun to resume it")
+    env = make_env(job.task)
+    model = make_forward_model(env, threads)
+    params = None
+    if job.algo.kind == "prhea":
+        params = load_params(run_dir, job.task, model.obs_dim, model.action_dim)
+    config = PlannerConfig(horizon=job.algo.horizon, generations=job.algo.generations)
+    limit = job.max_steps or (env.spec.max_episode_steps if env.spec else None) or 1000
+    episodes = []
+    for i in range(job.episodes):
+        # evaluation episodes of different training seeds use different env seeds
+        seed = 10_000 * (job.seed + 1) + i
+        rng = np.random.default_rng(seed)
+        prior = LearnedPrior(params, rng) if params is not None else None
+        episode = play_episode(env, Planner(model, config, rng, prior), seed, limit)
+        episodes.append(episode.summary())
+    model.close()
+    scores = np.array([e["return"] for e in episodes])
+    result = {
+        "task": job.task,
+        "algo": job.algo.name,
+        "kind": job.algo.kind,
+        "seed": job.seed,
+        "horizon": job.algo.horizon,
+        "generations": job.algo.generations,
+        "episodes": episodes,
+        "mean": float(scores.mean()),
+        "std": float(scores.std()),
+        "wall_s": round(time.perf_counter() - started, 2),
+    }
+    atomic_write_bytes(out / "results.json", json.dumps(result, indent=1).encode())
+    return result
+
+
+def _run_job_in_worker(job: Job, out: str, threads: int) -> dict[str, Any]:
+    return run_job(job, Path(out), threads)
+
+
+def run_experiment(
+    grid: Grid,
+    out: Path,
+    workers: int | None = None,
+    progress: Callable[[int, int, int, float], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run every unfinished job of `grid` under `out`, `workers` at a time.
+
+    `progress(done, running, total, eta_seconds)` is called as jobs start and finish."""
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "grid.json", json.dumps(asdict(grid), indent=1).encode())
+    jobs = jobs_of(grid)
+    cores = default_threads()
+    workers = max(1, min(workers or cores, len(jobs)))
+    threads = max(1, cores // workers)
+    results: dict[str, dict[str, Any]] = {}
+    pending = []
+    for job in jobs:
+        path = out / job.key / "results.json"
+        if path.exists():
+            results[job.key] = json.loads(path.read_text())
+        else:
+            pending.append(job)
+    total, started = len(jobs), time.perf_counter()
+    finished_now = 0
+
+    def report(running: int) -> None:
+        if progress is None:
+            return
+        elapsed = time.perf_counter() - started
+        rate = finished_now / elapsed if finished_now else 0.0  # jobs per second, this run
+        eta = (total - len(results)) / rate if rate else math.nan
+        progress(len(results), running, total, eta)
+
+    report(0)
+    # spawn, not fork: the parent may hold MuJoCo or JAX threads
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        futures = {
+            pool.submit(_run_job_in_worker, job, str(out / job.key), threads): job
+            for job in pending
+        }
+        remaining = set(futures)
+        while remaining:
+            report(min(workers, len(remaining)))
+            done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+            for future in done:
+                job = futures[future]
+                results[job.key] = future.result()
+                finished_now += 1
+    report(0)
+    return [results[job.key] for job in jobs]

@@ -1,0 +1,119 @@
+"""`prhea report`: the paper's tables and training curves from an experiment directory."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from prhea.play import atomic_write_bytes
+
+# The paper's numbers (its -v2 tasks), for reference beside ours.
+PAPER = {
+    "rhea-h20": {
+        "Ant-v5": "4891 +- 75", "HalfCheetah-v5": "6857 +- 379", "Hopper-v5": "285 +- 14",
+        "Humanoid-v5": "716 +- 113", "InvertedPendulum-v5": "321 +- 257",
+        "InvertedDoublePendulum-v5": "607 +- 118", "Swimmer-v5": "43 +- 2",
+        "Walker2d-v5": "182 +- 39",
+    },
+    "rhea-h50": {
+        "Ant-v5": "2681 +- 299", "HalfCheetah-v5": "17586 +- 1481", "Hopper-v5": "439 +- 82",
+        "Humanoid-v5": "2135 +- 1064", "InvertedPendulum-v5": "1000 +- 0",
+        "InvertedDoublePendulum-v5": "3056 +- 1828", "Swimmer-v5": "52 +- 4",
+        "Walker2d-v5": "1089 +- 560",
+    },
+    "prhea-h20": {
+        "Ant-v5": "3229 +- 202", "HalfCheetah-v5": "3162 +- 411", "Hopper-v5": "2795 +- 727",
+        "Humanoid-v5": "4531 +- 878", "InvertedPendulum-v5": "1000 +- 0",
+        "InvertedDoublePendulum-v5": "9344 +- 3", "Swimmer-v5": "138 +- 4",
+        "Walker2d-v5": "3901 +- 639",
+    },
+}  # fmt: skip
+
+
+class ReportError(ValueError):
+    """An experiment directory without results."""
+
+
+def load_results(experiment: Path) -> list[dict]:
+    """Finished jobs' results, in the grid's order of tasks and algorithms where known."""
+    results = [json.loads(p.read_text()) for p in sorted(experiment.glob("*/*/seed*/results.json"))]
+    if not results:
+        raise ReportError(f"{experiment} holds no finished jobs (no */*/seed*/results.json)")
+    grid_file = experiment / "grid.json"
+    if grid_file.exists():
+        grid = json.loads(grid_file.read_text())
+        tasks = {t: i for i, t in enumerate(grid["tasks"])}
+        algos = {a["name"]: i for i, a in enumerate(grid["algos"])}
+        results.sort(key=lambda r: (tasks.get(r["task"], 99), algos.get(r["algo"], 99), r["seed"]))
+    return results
+
+
+def tables(results: list[dict]) -> str:
+    """Markdown: one row per task, one column per algorithm, mean +- std over all episodes
+    of all seeds, with the paper's number beside it."""
+    tasks = list(dict.fromkeys(r["task"] for r in results))
+    algos = list(dict.fromkeys(r["algo"] for r in results))
+    lines = [
+        "| task | " + " | ".join(f"{a} | paper" for a in algos) + " |",
+        "|---|" + "---|---|" * len(algos),
+    ]
+    for task in tasks:
+        cells = []
+        for algo in algos:
+            runs = [r for r in results if r["task"] == task and r["algo"] == algo]
+            scores = np.array([e["return"] for r in runs for e in r["episodes"]])
+            ours = f"{scores.mean():.1f} +- {scores.std():.1f} ({len(runs)} seeds)" if runs else "-"
+            cells.append(f"{ours} | {PAPER.get(algo, {}).get(task, '-')}")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def curves(experiment: Path, out: Path) -> bool:
+    """Figure 2: training score against simulator steps, mean and std over seeds, per task."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for path in sorted(experiment.glob("*/*/seed*/train/progress.csv")):
+        rows = list(csv.DictReader(path.open()))
+        if rows:
+            task = path.parts[-5]
+            x = np.array([float(r["sim_steps"]) for r in rows])
+            y = np.array([float(r["score"]) for r in rows])
+            runs.setdefault(task, []).append((x, y))
+    if not runs:
+        return False
+    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 3.8), squeeze=False)
+    for ax, (task, series) in zip(axes[0], sorted(runs.items()), strict=True):
+        end = min(x[-1] for x, _ in series)
+        grid = np.linspace(0, end, 100)
+        curves_ = np.array([np.interp(grid, x, y) for x, y in series])
+        mean, std = curves_.mean(0), curves_.std(0)
+        ax.plot(grid / 1e6, mean, label=f"p-RHEA, mean of {len(series)} seeds")
+        ax.fill_between(grid / 1e6, mean - std, mean + std, alpha=0.25, label="+- 1 std")
+        ax.set_title(task)
+        ax.set_xlabel("simulator steps (millions)")
+        ax.set_ylabel("training episode score")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(out, buffer.getvalue())
+    return True
+
+
+def write_report(experiment: Path) -> list[Path]:
+    experiment = Path(experiment)
+    results = load_results(experiment)
+    written = [experiment / "tables.md"]
+    atomic_write_bytes(written[0], ("# Results\n\n" + tables(results)).encode())
+    if curves(experiment, experiment / "curves.png"):
+        written.append(experiment / "curves.png")
+    return written

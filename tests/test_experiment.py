@@ -1,0 +1,67 @@
+"""`prhea experiment` and `prhea report` on a tiny grid."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).parents[1] / "examples"
+
+
+def run_cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "prhea.cli", *args], capture_output=True, text=True, timeout=600
+    )
+
+
+def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
+    out = tmp_path / "exp"
+    result = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    finished = sorted(out.glob("*/*/seed*/results.json"))
+    assert len(finished) == 4  # 1 task x 2 algorithms x 2 seeds
+    for path in finished:
+        data = json.loads(path.read_text())
+        assert len(data["episodes"]) == 2
+    assert list(out.glob("InvertedPendulum-v5/prhea-h20/seed*/train/checkpoint.npz"))
+    stamps = [p.stat().st_mtime for p in finished]
+    started = time.perf_counter()
+    again = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out), "--no-progress")
+    assert again.returncode == 0, again.stderr
+    assert time.perf_counter() - started < 30  # nothing reruns
+    assert [p.stat().st_mtime for p in finished] == stamps
+    report = run_cli("report", str(out))
+    assert report.returncode == 0, report.stderr
+    table = (out / "tables.md").read_text()
+    assert "| InvertedPendulum-v5 |" in table and "rhea-h20" in table and "prhea-h20" in table
+    assert "321 +- 257" in table  # the paper's RHEA H=20 number beside ours
+    assert (out / "curves.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize(
+    ("content", "needle"),
+    [
+        ("not toml [", "cannot read grid"),
+        ("tasks = ['Hopper-v5']\nseeds = [0]", "malformed"),
+        (
+            "tasks = ['Nope-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='rhea'",
+            "unknown environment",
+        ),
+        ("tasks = ['Hopper-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='ppo'", "rhea or prhea"),
+    ],
+)
+def test_bad_grids_get_one_line(tmp_path, content, needle):
+    grid = tmp_path / "grid.toml"
+    grid.write_text(content)
+    result = run_cli("experiment", str(grid), "--out", str(tmp_path / "out"))
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert needle in result.stderr
+
+
+def test_report_of_an_empty_directory_is_one_line(tmp_path):
+    result = run_cli("report", str(tmp_path))
+    assert result.returncode == 2 and "no finished jobs" in result.stderr
