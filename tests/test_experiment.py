@@ -26,7 +26,7 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     for path in finished:
         data = json.loads(path.read_text())
         assert len(data["episodes"]) == 2
-    assert list(out.glob("InvertedPendulum-v5/prhea-h20/seed*/train/checkpoint.npz"))
+    assert list(out.glob("Hopper-v5/prhea-h20/seed*/train/checkpoint.npz"))
     stamps = [p.stat().st_mtime for p in finished]
     started = time.perf_counter()
     again = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out), "--no-progress")
@@ -36,8 +36,8 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     report = run_cli("report", str(out))
     assert report.returncode == 0, report.stderr
     table = (out / "tables.md").read_text()
-    assert "| InvertedPendulum-v5 |" in table and "rhea-h20" in table and "prhea-h20" in table
-    assert "321 +- 257" in table  # the paper's RHEA H=20 number beside ours
+    assert "| Hopper-v5 |" in table and "rhea-h20" in table and "prhea-h20" in table
+    assert "285 +- 14" in table  # the paper's RHEA H=20 number beside ours
     assert (out / "curves.png").stat().st_size > 0
 
 
@@ -65,3 +65,21 @@ def test_bad_grids_get_one_line(tmp_path, content, needle):
 def test_report_of_an_empty_directory_is_one_line(tmp_path):
     result = run_cli("report", str(tmp_path))
     assert result.returncode == 2 and "no finished jobs" in result.stderr
+
+
+def test_ray_gives_the_same_results_as_the_local_pool(tmp_path):
+    pytest.importorskip("ray")
+    tables = {}
+    for name, extra in (("local", []), ("ray", ["--ray"])):
+        out = tmp_path / name
+        result = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out), *extra)
+        assert result.returncode == 0, result.stderr
+        assert run_cli("report", str(out)).returncode == 0
+        tables[name] = (out / "tables.md").read_text()
+        # the Ray tasks' files came back into the experiment directory
+        assert list(out.glob("Hopper-v5/prhea-h20/seed*/train/checkpoint.npz"))
+    assert tables["ray"] == tables["local"]
+    for path in sorted((tmp_path / "local").glob("*/*/seed*/results.json")):
+        local = json.loads(path.read_text())
+        ray = json.loads((tmp_path / "ray" / path.relative_to(tmp_path / "local")).read_text())
+        assert [e["return"] for e in ray["episodes"]] == [e["return"] for e in local["episodes"]]

@@ -299,6 +299,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="jobs at a time (default: one per core)",
     )
+    experiment.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="run the jobs as Ray tasks: on the cluster at ADDRESS, or on a Ray started here "
+        "when no address is given (pip install 'prhea[ray]')",
+    )
     experiment.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     report = sub.add_parser(
@@ -517,7 +526,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         bar.set_postfix(running=running, left=left, refresh=False)
         bar.update(done - bar.n)
 
-    results = run_experiment(grid, out, args.workers, progress)
+    results = run_experiment(grid, out, args.workers, progress, args.ray)
     bar.close()
     print(f"{len(results)} jobs finished in {out}; next: prhea report {out}", file=sys.stderr)
     print(out)

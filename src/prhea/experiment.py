@@ -177,15 +177,40 @@ def _run_job_in_worker(job: Job, out: str, threads: int) -> dict[str, Any]:
     return run_job(job, Path(out), threads)
 
 
+def _read_tree(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def _write_tree(folder: Path, files: dict[str, bytes]) -> None:
+    for name, payload in files.items():
+        atomic_write_bytes(folder / name, payload)
+
+
+def _run_job_portable(
+    job: Job, files: dict[str, bytes], threads: int
+) -> tuple[dict[str, Any], dict[str, bytes]]:
+    """`run_job` in a private folder of whichever machine runs it. The job's files travel
+    both ways by value, so the experiment directory need not be on shared storage."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="prhea-job-") as folder:
+        _write_tree(Path(folder), files)
+        result = run_job(job, Path(folder), threads)
+        return result, _read_tree(Path(folder))
+
+
 def run_experiment(
     grid: Grid,
     out: Path,
     workers: int | None = None,
     progress: Callable[[int, int, int, float], None] | None = None,
+    ray_address: str | None = None,
 ) -> list[dict[str, Any]]:
     """Run every unfinished job of `grid` under `out`, `workers` at a time.
 
-    `progress(done, running, total, eta_seconds)` is called as jobs start and finish."""
+    With `ray_address` ("local" for a Ray started here), the jobs are Ray tasks of
+    `threads` CPUs each. `progress(done, running, total, eta_seconds)` is called as jobs
+    start and finish."""
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "grid.json", json.dumps(asdict(grid), indent=1).encode())
     jobs = jobs_of(grid)
@@ -212,6 +237,12 @@ def run_experiment(
         progress(len(results), running, total, eta)
 
     report(0)
+    if ray_address is not None:
+        for job, result in _run_on_ray(pending, out, threads, ray_address):
+            results[job.key] = result
+            finished_now += 1
+            report(0)
+        return [results[job.key] for job in jobs]
     # spawn, not fork: the parent may hold MuJoCo or JAX threads
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
@@ -229,3 +260,31 @@ def run_experiment(
                 finished_now += 1
     report(0)
     return [results[job.key] for job in jobs]
+
+
+def _run_on_ray(jobs: list[Job], out: Path, threads: int, address: str):
+    """Yield (job, result) as Ray tasks finish; each task's files are written under `out`."""
+    try:
+        import ray
+    except ImportError:
+        raise ExperimentError("--ray needs Ray: pip install 'prhea[ray]'") from None
+    if address == "local":
+        ray.init(num_cpus=default_threads(), include_dashboard=False, log_to_driver=False)
+    else:
+        ray.init(address=address, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=threads)(_run_job_portable)
+        refs = {}
+        for job in jobs:
+            folder = out / job.key
+            files = _read_tree(folder) if folder.exists() else {}
+            refs[task.remote(job, files, threads)] = job
+        remaining = list(refs)
+        while remaining:
+            done, remaining = ray.wait(remaining, num_returns=1)
+            job = refs[done[0]]
+            result, files = ray.get(done[0])
+            _write_tree(out / job.key, files)
+            yield job, result
+    finally:
+        ray.shutdown()
