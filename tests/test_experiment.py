@@ -39,6 +39,13 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     assert "| Hopper-v5 |" in table and "rhea-h20" in table and "prhea-h20" in table
     assert "285 +- 14" in table  # the paper's RHEA H=20 number beside ours
     assert (out / "curves.png").stat().st_size > 0
+    assert (out / "reward_trace.png").stat().st_size > 0  # the grid has no Swimmer: Hopper
+    if "offscreen rendering failed" not in report.stderr:
+        import imageio.v3 as iio
+
+        for algo in ("rhea-h20", "prhea-h20"):
+            frames = iio.imread(out / "videos" / f"Hopper-v5-{algo}.mp4")
+            assert frames.shape[0] == 16  # the reset frame and 15 steps
 
 
 @pytest.mark.parametrize(

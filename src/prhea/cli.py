@@ -312,12 +312,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     report = sub.add_parser(
         "report",
-        help="write tables.md and curves.png for an experiment directory",
-        description="Write Table I/II-style tables (mean +- std over all evaluation episodes "
-        "of all seeds, the paper's number beside each cell) and Figure 2-style training "
-        "curves into the experiment directory.",
+        help="write tables, figures and videos for an experiment directory",
+        description="Write into the experiment directory: tables.md (Tables I/II: mean +- "
+        "std over all evaluation episodes of all seeds, the paper's number beside each cell), "
+        "curves.png (Figure 2: training curves), reward_trace.png (Figure 3: rewards over one "
+        "episode) and videos/ (one MP4 per task and algorithm, replayed from the saved "
+        "actions and rendered offscreen; MUJOCO_GL defaults to egl).",
     )
     report.add_argument("experiment", type=Path, help="an experiment directory")
+    report.add_argument(
+        "--trace-task",
+        default="Swimmer-v5",
+        help="task of reward_trace.png (Figure 3); the first task if the grid lacks it",
+    )
+    report.add_argument(
+        "--no-videos", action="store_true", help="skip the MP4s (they render offscreen)"
+    )
 
     bench = sub.add_parser(
         "bench",
@@ -536,7 +546,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from prhea.report import write_report
 
-    for path in write_report(args.experiment):
+    for path in write_report(args.experiment, args.trace_task, not args.no_videos):
         print(path)
     return 0
 

@@ -122,7 +122,7 @@ def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
     from prhea.checkpoint import load_params
     from prhea.config import PlannerConfig
     from prhea.planner import Planner
-    from prhea.play import play_episode
+    from prhea.play import play_episode, save_trajectory
     from prhea.prior import LearnedPrior
     from prhea.sim.mujoco import make_env, make_forward_model
     from prhea.train import TrainConfig, Trainer
@@ -155,6 +155,7 @@ def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
         prior = LearnedPrior(params, rng) if params is not None else None
         episode = play_episode(env, Planner(model, config, rng, prior), seed, limit)
         episodes.append(episode.summary())
+        save_trajectory(out / "episodes" / f"episode{i}.npz", job.task, episode)
     model.close()
     scores = np.array([e["return"] for e in episodes])
     result = {

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -110,11 +111,102 @@ def curves(experiment: Path, out: Path) -> bool:
     return True
 
 
-def write_report(experiment: Path) -> list[Path]:
+def _first_episode(experiment: Path, result: dict) -> Path:
+    return (
+        experiment
+        / result["task"]
+        / result["algo"]
+        / f"seed{result['seed']}"
+        / "episodes"
+        / "episode0.npz"
+    )
+
+
+def reward_trace(experiment: Path, results: list[dict], task: str, out: Path) -> bool:
+    """Figure 3: per-step reward x 10 and cumulative reward over one episode of `task`, one
+    panel per algorithm (the first seed's first evaluation episode)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    firsts = {}
+    for r in results:
+        path = _first_episode(experiment, r)
+        if r["task"] == task and r["algo"] not in firsts and path.exists():
+            firsts[r["algo"]] = path
+    if not firsts:
+        return False
+    fig, axes = plt.subplots(len(firsts), 1, figsize=(8, 3 * len(firsts)), squeeze=False)
+    for ax, (algo, path) in zip(axes[:, 0], firsts.items(), strict=True):
+        with np.load(path, allow_pickle=False) as f:
+            rewards = f["rewards"]
+        steps = np.arange(1, len(rewards) + 1)
+        ax.plot(steps, 10 * rewards, color="tab:blue", lw=0.8, label="reward per step x 10")
+        ax.plot(steps, np.cumsum(rewards), color="tab:red", label="cumulative reward")
+        ax.set_title(f"{task}: {algo}, one evaluation episode")
+        ax.set_xlabel("env step")
+        ax.set_ylabel("reward (env units)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(out, buffer.getvalue())
+    return True
+
+
+def videos(experiment: Path, results: list[dict], size: tuple[int, int] = (320, 240)) -> list[Path]:
+    """One MP4 per task and algorithm: its first evaluation episode, replayed from the saved
+    actions (exact, so no planning) and rendered offscreen."""
+    import gymnasium as gym
+
+    from prhea.play import VideoRecorder
+
+    written, seen = [], set()
+    for r in results:
+        path = _first_episode(experiment, r)
+        if (r["task"], r["algo"]) in seen or not path.exists():
+            continue
+        seen.add((r["task"], r["algo"]))
+        with np.load(path, allow_pickle=False) as f:
+            actions, seed = f["actions"], int(f["seed"])
+        env = gym.make(r["task"], render_mode="rgb_array", width=size[0], height=size[1])
+        env.reset(seed=seed)
+        target = experiment / "videos" / f"{r['task']}-{r['algo']}.mp4"
+        recorder = VideoRecorder(env, target)
+        ok = False
+        try:
+            recorder()
+            for action in actions:
+                env.step(action)
+                recorder()
+            ok = True
+        finally:
+            recorder.close(keep=ok)
+            env.close()
+        written.append(target)
+    return written
+
+
+def write_report(
+    experiment: Path, trace_task: str = "Swimmer-v5", with_videos: bool = True
+) -> list[Path]:
     experiment = Path(experiment)
     results = load_results(experiment)
     written = [experiment / "tables.md"]
     atomic_write_bytes(written[0], ("# Results\n\n" + tables(results)).encode())
     if curves(experiment, experiment / "curves.png"):
         written.append(experiment / "curves.png")
+    task = trace_task if any(r["task"] == trace_task for r in results) else results[0]["task"]
+    if reward_trace(experiment, results, task, experiment / "reward_trace.png"):
+        written.append(experiment / "reward_trace.png")
+    if with_videos:
+        from prhea.play import NoRenderingError
+
+        try:
+            written += videos(experiment, results)
+        except NoRenderingError as exc:
+            print(f"prhea: videos skipped: {exc}", file=sys.stderr)
     return written
