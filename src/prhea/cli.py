@@ -589,7 +589,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     from prhea.checkpoint import CheckpointError
-    from prhea.experiment import ExperimentError
+    from prhea.experiment import ExperimentError, JobInterruptedError
     from prhea.play import ForwardModelMismatchError, NoRenderingError
     from prhea.report import ReportError
     from prhea.sim.mujoco import UnsupportedEnvError
@@ -620,8 +620,8 @@ def main(argv: list[str] | None = None) -> int:
     except ForwardModelMismatchError as exc:
         print(f"prhea: error: {_one_line(exc)}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("prhea: interrupted; finished episodes were saved", file=sys.stderr)
+    except (KeyboardInterrupt, JobInterruptedError):
+        print("prhea: interrupted; what finished is saved, and a rerun resumes", file=sys.stderr)
         return 130
 
 
