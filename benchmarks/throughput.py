@@ -15,7 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from prhea.play import atomic_write_bytes
+from prhea.files import atomic_write_bytes
 from prhea.sim.tasks import PAPER_TASKS
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"

@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from prhea.files import atomic_write_bytes
 from prhea.nets import param_shapes
-from prhea.play import atomic_write_bytes
 
 FORMAT = "prhea-checkpoint"
 VERSION = 1

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from prhea.play import atomic_write_bytes
+from prhea.files import atomic_write_bytes
 from prhea.sim.mujoco import default_threads
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from prhea.files import atomic_write_bytes, default_mode
 from prhea.planner import Planner
 
 
@@ -105,30 +106,6 @@ def play_episode(
     )
 
 
-def atomic_write_bytes(path: Path, payload: bytes) -> None:
-    """Write `payload` to `path` via a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        _default_mode(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _default_mode(path: Path) -> None:
-    """mkstemp makes files private (0600); give them the mode a plain open() would."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
-
-
 def save_trajectory(path: Path, env_id: str, episode: Episode) -> None:
     """One `.npz` per episode: env_id, seed, actions (T, act_dim), rewards (T)."""
     buffer = io.BytesIO()
@@ -192,7 +169,7 @@ class VideoRecorder:
     def close(self, keep: bool = True) -> None:
         self.writer.close()
         if keep:
-            _default_mode(self.tmp)
+            default_mode(self.tmp)
             os.replace(self.tmp, self.path)
         else:
             self.tmp.unlink(missing_ok=True)

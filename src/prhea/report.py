@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import csv
-import io
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from prhea.play import atomic_write_bytes
+from prhea.files import atomic_write_bytes, save_png
 
 # The paper's numbers (its -v2 tasks), for reference beside ours.
 PAPER = {
@@ -104,10 +103,7 @@ def curves(experiment: Path, out: Path) -> bool:
         ax.set_ylabel("training episode score (env reward)")
         ax.grid(alpha=0.3)
         ax.legend()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(out, buffer.getvalue())
+    save_png(fig, out)
     return True
 
 
@@ -150,10 +146,7 @@ def reward_trace(experiment: Path, results: list[dict], task: str, out: Path) ->
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(out, buffer.getvalue())
+    save_png(fig, out)
     return True
 
 

@@ -35,9 +35,10 @@ import numpy as np
 from prhea import checkpoint
 from prhea.buffer import ReplayBuffer
 from prhea.config import PlannerConfig, default_budget
+from prhea.files import atomic_write_bytes, save_png
 from prhea.nets import LearnConfig, init_params, make_optimizer, train_steps
 from prhea.planner import Planner
-from prhea.play import ForwardModelMismatchError, atomic_write_bytes
+from prhea.play import ForwardModelMismatchError
 from prhea.prior import LearnedPrior
 from prhea.sim.mujoco import EnvCopyModel, SimState, make_env, make_forward_model
 
@@ -484,7 +485,4 @@ def draw_curve(progress_csv: Path, out: Path, env_id: str) -> None:
     ax.set_title(f"p-RHEA training on {env_id}")
     ax.grid(alpha=0.3)
     ax.legend()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(out, buffer.getvalue())
+    save_png(fig, out)
