@@ -19,6 +19,7 @@ import dataclasses
 import io
 import json
 import math
+import os
 import signal
 import time
 import warnings
@@ -356,6 +357,7 @@ class Trainer:
         with open(self.run_dir / "progress.csv", "a") as f:
             f.write(line.getvalue())
             f.flush()
+            os.fsync(f.fileno())
 
     def _tensorboard(self, row: dict[str, Any]) -> None:
         if self._writer is None:
