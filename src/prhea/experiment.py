@@ -174,7 +174,13 @@ def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
     return result
 
 
-def _run_job_in_worker(job: Job, out: str, threads: int) -> dict[str, Any]:
+STOP_FILE = ".stop"  # written into the experiment directory when the grid is interrupted
+
+
+def _run_job_in_worker(job: Job, out: str, experiment: str, threads: int) -> dict[str, Any]:
+    # a job the pool had queued before an interrupt must not start
+    if (Path(experiment) / STOP_FILE).exists():
+        raise JobInterruptedError(f"{job.key}: not started, the grid was interrupted")
     return run_job(job, Path(out), threads)
 
 
@@ -246,19 +252,30 @@ def run_experiment(
         return [results[job.key] for job in jobs]
     # spawn, not fork: the parent may hold MuJoCo or JAX threads
     context = multiprocessing.get_context("spawn")
+    stop_file = out / STOP_FILE
+    stop_file.unlink(missing_ok=True)
     with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         futures = {
-            pool.submit(_run_job_in_worker, job, str(out / job.key), threads): job
+            pool.submit(_run_job_in_worker, job, str(out / job.key), str(out), threads): job
             for job in pending
         }
         remaining = set(futures)
-        while remaining:
-            report(min(workers, len(remaining)))
-            done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
-            for future in done:
-                job = futures[future]
-                results[job.key] = future.result()
-                finished_now += 1
+        try:
+            while remaining:
+                report(min(workers, len(remaining)))
+                done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+                for future in done:
+                    job = futures[future]
+                    results[job.key] = future.result()
+                    finished_now += 1
+        except BaseException:
+            # Ctrl-C reaches the workers too: running trainings checkpoint and stop. Jobs
+            # not yet started must not start, which the stop file tells the workers.
+            stop_file.touch()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        finally:
+            stop_file.unlink(missing_ok=True)
     report(0)
     return [results[job.key] for job in jobs]
 
