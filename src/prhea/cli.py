@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -136,15 +137,8 @@ def _add_threads(parser) -> None:
 
 
 def _planner_config(args: argparse.Namespace) -> PlannerConfig:
-    return PlannerConfig(
-        horizon=args.horizon,
-        generations=args.generations,
-        population_size=args.population_size,
-        gamma=args.gamma,
-        reward_scale=args.reward_scale,
-        sigma_scale=args.sigma_scale,
-        optimizer=args.optimizer,
-    )
+    fields = dataclasses.fields(PlannerConfig)
+    return PlannerConfig(**{f.name: getattr(args, f.name) for f in fields})
 
 
 def build_parser() -> argparse.ArgumentParser:

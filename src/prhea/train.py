@@ -102,25 +102,15 @@ class TrainConfig:
         return self.budget or default_budget(self.env_id)
 
     def planner_config(self) -> PlannerConfig:
-        return PlannerConfig(
-            horizon=self.horizon,
-            generations=self.generations,
-            population_size=self.population_size,
-            gamma=self.gamma,
-            reward_scale=self.reward_scale,
-            sigma_scale=self.sigma_scale,
-            optimizer=self.optimizer,
-        )
+        return _subset(PlannerConfig, self)
 
     def learn_config(self) -> LearnConfig:
-        return LearnConfig(
-            learning_rate=self.learning_rate,
-            rms_decay=self.rms_decay,
-            rms_eps=self.rms_eps,
-            max_grad_norm=self.max_grad_norm,
-            batch_size=self.batch_size,
-            updates_per_cycle=self.updates_per_cycle,
-        )
+        return _subset(LearnConfig, self)
+
+
+def _subset(cls: type, source: Any) -> Any:
+    """A `cls` dataclass from the same-named fields of `source` (TrainConfig is flat)."""
+    return cls(**{f.name: getattr(source, f.name) for f in dataclasses.fields(cls)})
 
 
 @dataclass
