@@ -16,8 +16,9 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "_native.h"
+
 #define MJ_STATE_TIME 1
-#define MAX_THREADS 256
 
 typedef void (*step_fn)(const void *m, void *d);
 typedef void (*set_state_fn)(const void *m, void *d, const double *state, int sig);
@@ -68,7 +69,8 @@ static int healthy(const prhea_job *j, const double *row) {
 }
 
 /* One worker's share of a job: sequences handed out one at a time. */
-static void run_worker(prhea_job *j, int32_t worker) {
+static void run_worker(void *arg, int32_t worker) {
+  prhea_job *j = (prhea_job *)arg;
   void *d = j->datas[worker];
   double *ctrl = j->ctrl_ptr[worker];
   double *warm = j->warm_ptr[worker];
@@ -104,8 +106,6 @@ static void run_worker(prhea_job *j, int32_t worker) {
  * rollouts), then sleep on a condition variable. */
 #define SPIN_ITERATIONS 200000
 
-typedef struct prhea_pool prhea_pool;
-
 typedef struct {
   prhea_pool *pool;
   int32_t index;
@@ -117,7 +117,8 @@ struct prhea_pool {
   prhea_worker workers[MAX_THREADS];
   pthread_mutex_t mutex;
   pthread_cond_t wake, done;
-  prhea_job *job;
+  prhea_task fn; /* the current job: fn(arg, worker) on every thread */
+  void *arg;
   uint64_t epoch;
   int32_t busy;
   int32_t stop;
@@ -143,7 +144,8 @@ static void *pool_thread(void *arg) {
     }
     if (__atomic_load_n(&p->stop, __ATOMIC_ACQUIRE)) return NULL;
     seen = epoch;
-    run_worker(__atomic_load_n(&p->job, __ATOMIC_ACQUIRE), w->index);
+    prhea_task fn = __atomic_load_n(&p->fn, __ATOMIC_ACQUIRE);
+    fn(__atomic_load_n(&p->arg, __ATOMIC_ACQUIRE), w->index);
     if (__atomic_sub_fetch(&p->busy, 1, __ATOMIC_ACQ_REL) == 0) {
       pthread_mutex_lock(&p->mutex);
       pthread_cond_signal(&p->done);
@@ -185,12 +187,14 @@ void prhea_pool_destroy(prhea_pool *p) {
   free(p);
 }
 
-/* Run the job on the pool's threads, the calling one included; returns the thread count.
- * Not reentrant: one job at a time per pool. */
-int32_t prhea_pool_run(prhea_pool *p, prhea_job *j) {
-  j->next = 0;
+int32_t prhea_pool_size(const prhea_pool *p) { return p->nthread; }
+
+/* Run fn(arg, worker) on each of the pool's threads, worker 0 being the calling one, and
+ * return when all have returned. Not reentrant: one job at a time per pool. */
+void prhea_pool_execute(prhea_pool *p, prhea_task fn, void *arg) {
   int32_t helpers = p->nthread - 1;
-  __atomic_store_n(&p->job, j, __ATOMIC_RELEASE);
+  __atomic_store_n(&p->fn, fn, __ATOMIC_RELEASE);
+  __atomic_store_n(&p->arg, arg, __ATOMIC_RELEASE);
   __atomic_store_n(&p->busy, helpers, __ATOMIC_RELEASE);
   if (helpers > 0) {
     __atomic_add_fetch(&p->epoch, 1, __ATOMIC_ACQ_REL);
@@ -198,7 +202,7 @@ int32_t prhea_pool_run(prhea_pool *p, prhea_job *j) {
     pthread_cond_broadcast(&p->wake);
     pthread_mutex_unlock(&p->mutex);
   }
-  run_worker(j, 0);
+  fn(arg, 0);
   for (int spin = 0; __atomic_load_n(&p->busy, __ATOMIC_ACQUIRE) > 0 && spin < SPIN_ITERATIONS;
        spin++) {
   }
@@ -207,5 +211,11 @@ int32_t prhea_pool_run(prhea_pool *p, prhea_job *j) {
     while (__atomic_load_n(&p->busy, __ATOMIC_ACQUIRE) > 0) pthread_cond_wait(&p->done, &p->mutex);
     pthread_mutex_unlock(&p->mutex);
   }
+}
+
+/* Run a rollout job on the pool's threads; returns the thread count. */
+int32_t prhea_pool_run(prhea_pool *p, prhea_job *j) {
+  j->next = 0;
+  prhea_pool_execute(p, run_worker, j);
   return p->nthread;
 }

@@ -16,7 +16,7 @@ import numpy as np
 # Offscreen rendering (videos) needs a GL backend chosen before MuJoCo loads one.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from prhea.config import PlannerConfig  # noqa: E402
+from prhea.config import LEARNERS, PlannerConfig  # noqa: E402
 from prhea.optim.cmaes import OPTIMIZERS  # noqa: E402
 from prhea.sim.mujoco import BACKENDS, MAX_THREADS, make_env  # noqa: E402
 
@@ -243,6 +243,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=5.0,
         help="and at least every this many minutes",
     )
+    train.add_argument(
+        "--learner",
+        choices=LEARNERS,
+        default="auto",
+        help="network updates: native (prhea's C step, 2 threads; auto picks it where it is "
+        "built) or jax (one jitted lax.scan, the reference)",
+    )
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_planner_options(train, generations=5)
     group = train.add_argument_group("learning (Table IV defaults)")
@@ -455,7 +462,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         if args.out is not None:
             raise UsageError("--resume continues its own run directory; drop --out")
-        trainer = Trainer.resume(args.resume, args.threads, args.budget)
+        trainer = Trainer.resume(args.resume, args.threads, args.budget, args.learner)
     else:
         if args.env_id is None:
             raise UsageError("give ENV_ID, or --resume RUN_DIR")
@@ -485,7 +492,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         )
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = args.out or Path("runs") / f"{args.env_id}-prhea-{args.seed}-{stamp}"
-        trainer = Trainer.create(config, out, args.threads)
+        trainer = Trainer.create(config, out, args.threads, args.learner)
     budget = trainer.config.total_budget
     bar = _progress(budget, f"train {trainer.config.env_id}", args.no_progress)
     bar.unit, bar.unit_scale = "sim step", True

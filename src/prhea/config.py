@@ -6,6 +6,9 @@ from dataclasses import dataclass
 
 from prhea.optim.cmaes import OPTIMIZERS
 
+# How the networks' updates run (`prhea.learner`): the native C step where it is built, or JAX.
+LEARNERS = ("auto", "native", "jax")
+
 
 @dataclass(frozen=True)
 class PlannerConfig:

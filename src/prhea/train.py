@@ -30,14 +30,14 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from prhea import checkpoint
 from prhea.buffer import ReplayBuffer
 from prhea.config import PlannerConfig, default_budget
 from prhea.files import atomic_write_bytes, save_png
-from prhea.nets import LearnConfig, init_params, make_optimizer, train_steps
+from prhea.learner import make_learner
+from prhea.nets import LearnConfig, init_params
 from prhea.planner import Planner
 from prhea.play import ForwardModelMismatchError
 from prhea.prior import LearnedPrior
@@ -150,36 +150,54 @@ def _stop_on_signals() -> Iterator[Callable[[], bool]]:
 class Trainer:
     """One training run in `run_dir`: `Trainer.create(...)` or `Trainer.resume(...)`."""
 
-    def __init__(self, config: TrainConfig, run_dir: Path, threads: int | None = None) -> None:
+    def __init__(
+        self,
+        config: TrainConfig,
+        run_dir: Path,
+        threads: int | None = None,
+        learner: str = "auto",
+    ) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
         self.env = make_env(config.env_id)
         self.model = make_forward_model(self.env, threads)
         self.obs_dim, self.action_dim = self.model.obs_dim, self.model.action_dim
-        self.optimizer = make_optimizer(config.learn_config())
         seeds = np.random.SeedSequence(config.seed).spawn(3)
         self.planner_rng, self.policy_rng, self.batch_rng = (
             np.random.default_rng(s) for s in seeds
         )
-        self.params = init_params(jax.random.key(config.seed), self.obs_dim, self.action_dim)
-        self.opt_state = self.optimizer.init(self.params)
+        params = init_params(jax.random.key(config.seed), self.obs_dim, self.action_dim)
+        self.learner = make_learner(
+            params, config.learn_config(), learner, threads=min(2, self.model.threads)
+        )
         self.buffer = ReplayBuffer(config.buffer_size, self.obs_dim, self.action_dim)
         self.counters = Counters()
         self.prior = LearnedPrior(
-            self.params, self.policy_rng, lambda: len(self.buffer) >= config.replay_start
+            self.learner.params, self.policy_rng, lambda: len(self.buffer) >= config.replay_start
         )
         self.planner = Planner(self.model, config.planner_config(), self.planner_rng, self.prior)
         self._writer = None
         self._curve_drawn = -math.inf
         self.last_score: float | None = None
 
+    @property
+    def params(self) -> dict[str, np.ndarray]:
+        """The networks' current parameters."""
+        return self.learner.params
+
     # -- run directory -------------------------------------------------------------------------
     @classmethod
-    def create(cls, config: TrainConfig, run_dir: Path, threads: int | None = None) -> Trainer:
+    def create(
+        cls,
+        config: TrainConfig,
+        run_dir: Path,
+        threads: int | None = None,
+        learner: str = "auto",
+    ) -> Trainer:
         run_dir = Path(run_dir)
         if (run_dir / checkpoint.FILENAME).exists():
             raise FileExistsError(f"{run_dir} already holds a run; use --resume {run_dir}")
-        trainer = cls(config, run_dir, threads)
+        trainer = cls(config, run_dir, threads, learner)
         run_dir.mkdir(parents=True, exist_ok=True)
         trainer._write_config()
         atomic_write_bytes(run_dir / "progress.csv", (",".join(PROGRESS_COLUMNS) + "\n").encode())
@@ -188,7 +206,11 @@ class Trainer:
 
     @classmethod
     def resume(
-        cls, run_dir: Path, threads: int | None = None, budget: int | None = None
+        cls,
+        run_dir: Path,
+        threads: int | None = None,
+        budget: int | None = None,
+        learner: str = "auto",
     ) -> Trainer:
         run_dir = Path(run_dir)
         try:
@@ -212,7 +234,7 @@ class Trainer:
                 "the resumed run will not repeat an uninterrupted one exactly",
                 stacklevel=2,
             )
-        trainer = cls(config, run_dir, threads)
+        trainer = cls(config, run_dir, threads, learner)
         if isinstance(trainer.model, EnvCopyModel):
             trainer.close()
             raise checkpoint.CheckpointError(
@@ -305,12 +327,9 @@ class Trainer:
         obs, actions, returns = self.buffer.sample(
             self.batch_rng, cfg.updates_per_cycle, cfg.batch_size
         )
-        self.params, self.opt_state, losses = train_steps(
-            self.optimizer, self.params, self.opt_state, obs, actions, returns
-        )
-        self.prior.update(self.params)
+        c.policy_loss, c.value_loss = self.learner.update(obs, actions, returns)
+        self.prior.update(self.learner.params)
         c.updates += cfg.updates_per_cycle
-        c.policy_loss, c.value_loss = float(losses["policy_loss"]), float(losses["value_loss"])
         c.learn_s += time.perf_counter() - started
 
     def _end_episode(self) -> None:
@@ -365,6 +384,7 @@ class Trainer:
             self._writer.close()
             self._writer = None
         self.model.close()
+        self.learner.close()
 
     # -- checkpoints ---------------------------------------------------------------------------
     def save(self) -> None:
@@ -374,8 +394,8 @@ class Trainer:
         arrays: dict[str, np.ndarray] = {
             f"params/{k}": np.asarray(v) for k, v in self.params.items()
         }
-        leaves = jax.tree_util.tree_leaves(self.opt_state)
-        arrays.update({f"opt/{i:03d}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
+        leaves = self.learner.mean_squares()
+        arrays.update({f"opt/{i:03d}": leaf for i, leaf in enumerate(leaves)})
         arrays.update(self.buffer.state())
         warm, best = self.planner.warm_start()
         arrays["planner/warm_start"] = np.zeros(0) if warm is None else warm
@@ -401,16 +421,13 @@ class Trainer:
 
     def _load_state(self, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
         try:
-            self.params = {
-                k: jnp.asarray(v)
-                for k, v in checkpoint.params_from(arrays, self.obs_dim, self.action_dim).items()
-            }
-            leaves, treedef = jax.tree_util.tree_flatten(self.optimizer.init(self.params))
-            saved = [arrays[f"opt/{i:03d}"] for i in range(len(leaves))]
-            for fresh, old in zip(leaves, saved, strict=True):
-                if np.shape(fresh) != old.shape:
+            params = checkpoint.params_from(arrays, self.obs_dim, self.action_dim)
+            # one mean square per parameter, in sorted-name order (docs/checkpoint-format.md)
+            saved = [arrays[f"opt/{i:03d}"] for i in range(len(params))]
+            for name, old in zip(sorted(params), saved, strict=True):
+                if params[name].shape != old.shape:
                     raise checkpoint.CheckpointError("optimiser state does not match the networks")
-            self.opt_state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(v) for v in saved])
+            self.learner.load(params, saved)
             self.buffer.load(arrays)
             self.counters = Counters(**header["counters"])
             rngs = header["rng"]
@@ -441,7 +458,7 @@ class Trainer:
             raise checkpoint.CheckpointError(
                 f"checkpoint does not fit this env or is incomplete ({exc})"
             ) from None
-        self.prior.update(self.params)
+        self.prior.update(self.learner.params)
         _truncate_progress(self.run_dir / "progress.csv", rows)
 
 

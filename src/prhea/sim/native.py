@@ -1,7 +1,8 @@
-"""ctypes binding of the native rollout kernel (`prhea/_native.c`).
+"""ctypes binding of the native kernel (`prhea/_native.c`, `prhea/_learn.c`).
 
 The kernel steps whole batches in POSIX threads with no Python in the loop, stops each
-sequence at its first terminal step, and records the MjData fields the task reads. The
+sequence at its first terminal step, and records the MjData fields the task reads; it also
+runs p-RHEA's learning step (bound in `prhea.learner`). The
 MuJoCo functions it calls are looked up in the libmujoco that the `mujoco` package loaded,
 so both share one MuJoCo. `load()` returns None where the kernel was not built.
 """
@@ -71,6 +72,11 @@ class Kernel:
         self.pool_run = library.prhea_pool_run
         self.pool_run.argtypes = [ctypes.c_void_p, ctypes.POINTER(Job)]
         self.pool_run.restype = ctypes.c_int32
+        # The learning step (_learn.c); None in a kernel built before it existed.
+        self.learn = getattr(library, "prhea_learn", None)
+        if self.learn is not None:
+            self.learn.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+            self.learn.restype = ctypes.c_int32
 
         def address(name: str) -> int:
             return ctypes.cast(getattr(libmujoco, name), ctypes.c_void_p).value

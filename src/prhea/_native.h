@@ -1,0 +1,17 @@
+/* The thread pool shared by prhea's native rollouts (_native.c) and learner (_learn.c). */
+#ifndef PRHEA_NATIVE_H
+#define PRHEA_NATIVE_H
+
+#include <stdint.h>
+
+#define MAX_THREADS 256
+
+typedef struct prhea_pool prhea_pool;
+typedef void (*prhea_task)(void *arg, int32_t worker);
+
+prhea_pool *prhea_pool_create(int32_t nthread);
+void prhea_pool_destroy(prhea_pool *p);
+int32_t prhea_pool_size(const prhea_pool *p);
+void prhea_pool_execute(prhea_pool *p, prhea_task fn, void *arg);
+
+#endif

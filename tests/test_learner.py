@@ -1,0 +1,88 @@
+"""The native learning step computes what `nets.train_steps` (JAX) computes."""
+
+import jax
+import numpy as np
+import pytest
+
+from prhea.learner import JaxLearner, NativeLearner, make_learner
+from prhea.nets import LearnConfig, init_params
+from prhea.sim import native
+
+KERNEL = native.load()
+needs_kernel = pytest.mark.skipif(
+    KERNEL is None or KERNEL.learn is None, reason="native kernel not built"
+)
+
+
+def problem(obs_dim: int, action_dim: int, batch: int, updates: int = 50, seed: int = 0):
+    params = {
+        k: np.asarray(v) for k, v in init_params(jax.random.key(seed), obs_dim, action_dim).items()
+    }
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((updates, batch, obs_dim)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (updates, batch, action_dim)).astype(np.float32)
+    returns = (3 * rng.standard_normal((updates, batch))).astype(np.float32)
+    return params, (obs, actions, returns)
+
+
+@needs_kernel
+@pytest.mark.parametrize(
+    ("obs_dim", "action_dim", "batch"),
+    [(11, 3, 32), (1, 1, 5), (17, 6, 33)],  # Hopper's shapes; sizes off the 2 x 32 tiles
+)
+def test_native_matches_jax(obs_dim, action_dim, batch):
+    params, batches = problem(obs_dim, action_dim, batch)
+    reference = JaxLearner(params, LearnConfig())
+    learner = NativeLearner(params, LearnConfig(), KERNEL, threads=2)
+    for _ in range(4):
+        expected, got = reference.update(*batches), learner.update(*batches)
+        np.testing.assert_allclose(got, expected, rtol=1e-5)
+    for name, value in reference.params.items():
+        np.testing.assert_allclose(learner.params[name], value, rtol=1e-4, atol=1e-6, err_msg=name)
+    for want, have in zip(reference.mean_squares(), learner.mean_squares(), strict=True):
+        np.testing.assert_allclose(have, want, rtol=1e-4, atol=1e-9)
+    learner.close()
+
+
+@needs_kernel
+def test_native_result_does_not_depend_on_threads():
+    params, batches = problem(11, 3, 32)
+    one = NativeLearner(params, LearnConfig(), KERNEL, threads=1)
+    two = NativeLearner(params, LearnConfig(), KERNEL, threads=2)
+    for _ in range(3):
+        assert one.update(*batches) == two.update(*batches)
+    for name, value in one.params.items():
+        np.testing.assert_array_equal(two.params[name], value)
+
+
+@pytest.mark.parametrize("backend", ["jax", pytest.param("native", marks=needs_kernel)])
+def test_state_round_trip_continues_exactly(backend):
+    """What a checkpoint keeps (parameters, mean squares) is the whole learner state."""
+    params, batches = problem(4, 1, 32, updates=10)
+    first = make_learner(params, LearnConfig(), backend)
+    first.update(*batches)
+    saved = ({k: v.copy() for k, v in first.params.items()}, first.mean_squares())
+    second = make_learner(params, LearnConfig(), backend)
+    second.load(*saved)
+    assert first.update(*batches) == second.update(*batches)
+    for name, value in first.params.items():
+        np.testing.assert_array_equal(second.params[name], value)
+
+
+@needs_kernel
+def test_native_learner_continues_a_jax_state():
+    """A checkpoint written with one learner resumes with the other."""
+    params, batches = problem(11, 3, 32)
+    jax_learner = JaxLearner(params, LearnConfig())
+    jax_learner.update(*batches)
+    native_learner = NativeLearner(params, LearnConfig(), KERNEL)
+    native_learner.load(jax_learner.params, jax_learner.mean_squares())
+    np.testing.assert_allclose(
+        native_learner.update(*batches), jax_learner.update(*batches), rtol=1e-5
+    )
+
+
+def test_unknown_learner_is_rejected():
+    params, _ = problem(4, 1, 8)
+    with pytest.raises(ValueError, match="unknown learner"):
+        make_learner(params, LearnConfig(), "torch")
