@@ -13,13 +13,10 @@ import argparse
 import json
 import subprocess
 import sys
-from pathlib import Path
 
-from prhea.files import atomic_write_bytes
+from docsection import write_section
+
 from prhea.sim.tasks import PAPER_TASKS
-
-DOC = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
-BEGIN, END = "<!-- THROUGHPUT:BEGIN -->", "<!-- THROUGHPUT:END -->"
 
 
 def main() -> None:
@@ -35,7 +32,6 @@ def main() -> None:
         rows.append(json.loads(out))
         print(rows[-1], file=sys.stderr)
     lines = [
-        BEGIN,
         f"Command: `.venv/bin/python benchmarks/throughput.py --states {args.states}` "
         "(each row is one `prhea bench ENV --json` run).",
         "",
@@ -51,11 +47,7 @@ def main() -> None:
             f"| {r['planner_vs_gym_loop']:.2f} | {r['raw_vs_gym_loop']:.2f} "
             f"| {r['planner_time_in_simulation']:.1%} |"
         )
-    lines.append(END)
-    text = DOC.read_text() if DOC.exists() else f"# Benchmarks\n\n{BEGIN}\n{END}\n"
-    head, rest = text.split(BEGIN, 1)
-    tail = rest.split(END, 1)[1]
-    atomic_write_bytes(DOC, (head + "\n".join(lines) + tail).encode())
+    write_section("THROUGHPUT", lines)
 
 
 if __name__ == "__main__":

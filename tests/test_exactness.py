@@ -1,13 +1,21 @@
 """The forward model's rewards, terminations and observations equal Gymnasium v5's `step()`."""
 
 import gymnasium as gym
+import jax
 import mujoco
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from prhea.sim.mujoco import EnvCopyModel, NativeModel, make_env, make_forward_model
+from prhea.nets import LEAK, NumpyNets, init_params
+from prhea.sim.mujoco import (
+    EnvCopyModel,
+    GaussianMLPPolicy,
+    NativeModel,
+    make_env,
+    make_forward_model,
+)
 from tests.conftest import reachable_env
 
 TOLERANCE = 1e-9
@@ -128,3 +136,55 @@ def test_closed_loop_policy_rollouts_match_open_loop_replay():
         np.testing.assert_allclose(
             closed.obs[i, :length], opened.obs[i, :length], atol=TOLERANCE, rtol=0
         )
+
+
+def mlp_policy(model, population, horizon, seed=0, scale=30.0):
+    """A leaky-ReLU MLP policy with p-RHEA's shapes, its head scaled up so actions vary."""
+    params = NumpyNets(init_params(jax.random.key(seed), model.obs_dim, model.action_dim)).params
+    layers = tuple(
+        (params[f"policy/w{i}"] * (scale if i == 3 else 1.0), params[f"policy/b{i}"])
+        for i in (1, 2, 3)
+    )
+    noise = np.random.default_rng(seed).standard_normal((population, horizon, model.action_dim))
+    return GaussianMLPPolicy(layers, np.full(model.action_dim, 0.3), noise, LEAK)
+
+
+def test_native_closed_loop_rollouts_are_exact_and_follow_the_policy(env_id):
+    """Generation 1 inside the kernel: its actions replay open loop to the same rewards, and
+    each is the policy's action for the observation the env would give at that step."""
+    env = reachable_env(env_id, seed=3, steps=4)
+    model = make_forward_model(env, threads=2)
+    if not isinstance(model, NativeModel):
+        pytest.skip("native kernel not built")
+    assert model._runs_policy(mlp_policy(model, 1, 1))  # the task's observation was compiled
+    start = model.capture(env.unwrapped.data)
+    policy = mlp_policy(model, population=6, horizon=15)
+    closed = model.simulate_policy(start, policy, 6, 15, record_obs=True)
+    opened = model.simulate(start, closed.actions)
+    np.testing.assert_array_equal(closed.rewards, opened.rewards)
+    np.testing.assert_array_equal(closed.lengths, opened.lengths)
+    before = np.concatenate(
+        (np.repeat(model.observation(start)[None, None], 6, axis=0), closed.obs[:, :-1]), axis=1
+    )
+    expected = np.clip(
+        policy.mean(before) + policy.std * policy.noise, model.action_low, model.action_high
+    )
+    for i, length in enumerate(closed.lengths):
+        np.testing.assert_allclose(closed.actions[i, :length], expected[i, :length], atol=1e-12)
+    # the Python path (other backends) draws the same actions from the same noise
+    threaded = make_forward_model(env, threads=2, backend="threads")
+    python_path = threaded.simulate_policy(start, policy, 6, 15)
+    np.testing.assert_array_equal(python_path.lengths, closed.lengths)
+    np.testing.assert_allclose(python_path.actions, closed.actions, atol=1e-8)
+
+
+def test_policy_noise_of_the_wrong_shape_and_nan_actions_are_rejected():
+    env = reachable_env("Hopper-v5", seed=0, steps=2)
+    model = make_forward_model(env, threads=1)
+    start = model.capture(env.unwrapped.data)
+    with pytest.raises(ValueError, match="noise must have shape"):
+        model.simulate_policy(start, mlp_policy(model, 3, 5), population=4, horizon=5)
+    broken = mlp_policy(model, 4, 5)
+    broken.layers[2][1][:] = np.nan
+    with pytest.raises(ValueError, match="NaN or infinite actions"):
+        model.simulate_policy(start, broken, population=4, horizon=5)

@@ -46,14 +46,7 @@ static int32_t outputs(const prhea_learn_job *j, int net) {
 }
 
 /* The matrix products are blocked into 2 x 32 tiles of the result held in registers, with
- * GCC/Clang vector types; on x86-64 Linux GCC also builds an AVX2 + FMA clone of each and
- * picks one when the library loads. */
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
-#define KERNEL __attribute__((target_clones("arch=x86-64-v3", "default")))
-#else
-#define KERNEL
-#endif
-
+ * GCC/Clang vector types (and KERNEL's AVX2 + FMA clones, see _native.h). */
 typedef float v8 __attribute__((vector_size(32)));
 #define TILE_ROWS 2
 #define TILE_VECTORS 4

@@ -7,10 +7,17 @@
  * first step whose record leaves one of the task's healthy ranges. Sequences are handed out
  * one at a time to the threads of a persistent pool, each with its own mjData.
  *
+ * Closed loop (p-RHEA's generation 1): with a policy, the control of each step is computed
+ * here from the record of the step before (the start row for the first): the observation is
+ * read from record columns through a small program (copy, sin, cos or clip per element), a
+ * leaky-ReLU MLP gives the Gaussian's mean, pre-drawn noise times the std is added, and the
+ * action is clipped to the bounds and written to the control array.
+ *
  * No MuJoCo header is needed: the MuJoCo functions come in as pointers, looked up by the
  * caller in the libmujoco that the `mujoco` Python package has loaded, and the mjModel and
  * mjData arguments are opaque pointers. mjtNum is double in the official builds.
  */
+#include <math.h>
 #include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -24,6 +31,24 @@ typedef void (*step_fn)(const void *m, void *d);
 typedef void (*set_state_fn)(const void *m, void *d, const double *state, int sig);
 typedef void (*get_state_fn)(const void *m, const void *d, double *state, int sig);
 
+#define OBS_COPY 0
+#define OBS_SIN 1
+#define OBS_COS 2
+#define OBS_CLIP 3
+
+/* a_t = clip(mu(obs_t) + std * noise_t, low, high), mu = obs -> h1 -> h2 (leaky) -> action */
+typedef struct {
+  int32_t obs_dim, hidden1, hidden2, action_dim;
+  const int32_t *obs_column, *obs_op; /* (obs_dim,) observation program */
+  const double *obs_low, *obs_high;   /* (obs_dim,) bounds of OBS_CLIP */
+  const double *w1, *b1, *w2, *b2, *w3, *b3; /* row-major (in, out) weights */
+  const double *std, *low, *high;            /* (action_dim,) */
+  double leak;
+  const double *noise;     /* (m, k, action_dim) standard normal draws */
+  const double *record_in; /* (m, width) the start state's record row */
+  double *scratch;         /* (nthread, obs_dim + hidden1 + hidden2) */
+} prhea_policy;
+
 typedef struct {
   /* MuJoCo */
   step_fn step;
@@ -36,7 +61,7 @@ typedef struct {
   int32_t m, k, width;
   const double *physics_in; /* (m, nstate) */
   const double *warm_in;    /* (m, nv) */
-  const double *ctrl;       /* (m, k, nu) */
+  double *ctrl;             /* (m, k, nu): read, or written by the policy */
   double *physics_out;      /* (m, nstate) */
   double *warm_out;         /* (m, nv) */
   double *record;           /* (m, k, width) */
@@ -56,6 +81,7 @@ typedef struct {
   double *const *warm_ptr;    /* (nthread,) */
   double *const *field_ptr;   /* (nthread, nfields) */
   int32_t next;               /* next sequence to hand out */
+  const prhea_policy *policy; /* NULL: open loop */
 } prhea_job;
 
 static int healthy(const prhea_job *j, const double *row) {
@@ -68,6 +94,45 @@ static int healthy(const prhea_job *j, const double *row) {
   return 1;
 }
 
+/* out (n) = in (k) w (k, n) + b, then leaky ReLU if leak > 0 */
+KERNEL static void layer(const double *restrict in, const double *restrict w,
+                         const double *restrict b, double *restrict out, int32_t k_dim,
+                         int32_t n_dim, double leak) {
+  memcpy(out, b, sizeof(double) * n_dim);
+  for (int32_t k = 0; k < k_dim; k++) {
+    double a = in[k];
+    const double *wk = w + (size_t)k * n_dim;
+    for (int32_t n = 0; n < n_dim; n++) out[n] += a * wk[n];
+  }
+  if (leak > 0)
+    for (int32_t n = 0; n < n_dim; n++) out[n] = out[n] > 0 ? out[n] : leak * out[n];
+}
+
+/* The policy's action for the state recorded in `row`, with this step's noise. */
+static void policy_action(const prhea_policy *p, const double *row, const double *noise,
+                          double *scratch, double *action) {
+  double *obs = scratch, *h1 = obs + p->obs_dim, *h2 = h1 + p->hidden1;
+  for (int32_t o = 0; o < p->obs_dim; o++) {
+    double v = row[p->obs_column[o]];
+    switch (p->obs_op[o]) {
+      case OBS_SIN: v = sin(v); break;
+      case OBS_COS: v = cos(v); break;
+      case OBS_CLIP:
+        v = v < p->obs_low[o] ? p->obs_low[o] : (v > p->obs_high[o] ? p->obs_high[o] : v);
+        break;
+      default: break;
+    }
+    obs[o] = v;
+  }
+  layer(obs, p->w1, p->b1, h1, p->obs_dim, p->hidden1, p->leak);
+  layer(h1, p->w2, p->b2, h2, p->hidden1, p->hidden2, p->leak);
+  layer(h2, p->w3, p->b3, action, p->hidden2, p->action_dim, 0);
+  for (int32_t a = 0; a < p->action_dim; a++) {
+    double v = action[a] + p->std[a] * noise[a];
+    action[a] = v < p->low[a] ? p->low[a] : (v > p->high[a] ? p->high[a] : v);
+  }
+}
+
 /* One worker's share of a job: sequences handed out one at a time. */
 static void run_worker(void *arg, int32_t worker) {
   prhea_job *j = (prhea_job *)arg;
@@ -75,6 +140,9 @@ static void run_worker(void *arg, int32_t worker) {
   double *ctrl = j->ctrl_ptr[worker];
   double *warm = j->warm_ptr[worker];
   double *const *fields = j->field_ptr + (size_t)worker * j->nfields;
+  const prhea_policy *p = j->policy;
+  double *scratch =
+      p ? p->scratch + (size_t)worker * (p->obs_dim + p->hidden1 + p->hidden2) : NULL;
   for (;;) {
     int32_t i = __atomic_fetch_add(&j->next, 1, __ATOMIC_RELAXED);
     if (i >= j->m) break;
@@ -82,7 +150,14 @@ static void run_worker(void *arg, int32_t worker) {
     memcpy(warm, j->warm_in + (size_t)i * j->nv, sizeof(double) * j->nv);
     int32_t t = 0;
     while (t < j->k) {
-      memcpy(ctrl, j->ctrl + ((size_t)i * j->k + t) * j->nu, sizeof(double) * j->nu);
+      double *step_ctrl = j->ctrl + ((size_t)i * j->k + t) * j->nu;
+      if (p) {
+        const double *prev = t == 0 ? p->record_in + (size_t)i * j->width
+                                    : j->record + ((size_t)i * j->k + t - 1) * j->width;
+        policy_action(p, prev, p->noise + ((size_t)i * j->k + t) * p->action_dim, scratch,
+                      step_ctrl);
+      }
+      memcpy(ctrl, step_ctrl, sizeof(double) * j->nu);
       for (int32_t s = 0; s < j->frame_skip; s++) j->step(j->model, d);
       if (j->rne_post) j->rne_post(j->model, d);
       double *row = j->record + ((size_t)i * j->k + t) * j->width;

@@ -6,6 +6,14 @@
 
 #define MAX_THREADS 256
 
+/* Hot loops get an AVX2 + FMA clone beside the baseline one where GCC can build and pick one
+ * at load time (x86-64 Linux). */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define KERNEL __attribute__((target_clones("arch=x86-64-v3", "default")))
+#else
+#define KERNEL
+#endif
+
 typedef struct prhea_pool prhea_pool;
 typedef void (*prhea_task)(void *arg, int32_t worker);
 

@@ -6,16 +6,17 @@ from collections.abc import Callable
 
 import numpy as np
 
-from prhea.nets import NumpyNets, Params
-from prhea.sim.mujoco import ForwardModel, Rollout, SimState
+from prhea.nets import LEAK, NumpyNets, Params
+from prhea.sim.mujoco import ForwardModel, GaussianMLPPolicy, Rollout, SimState
 
 
 class LearnedPrior:
     """`planner.Prior` from network parameters.
 
     Generation 1 is NP closed-loop rollouts: at each step the simulated state goes through the
-    policy, an action is drawn from N(mean, exp(log_std)^2) with `rng`, clipped to the bounds,
-    and simulated (Algorithm 1, line 4). `value_active()` says whether V(s_L) enters the
+    policy, an action is drawn from N(mean, exp(log_std)^2), clipped to the bounds, and
+    simulated (Algorithm 1, line 4). The standard normal draws of all NP x H steps are taken
+    from `rng` up front, so that the native kernel can run the rollouts without Python. `value_active()` says whether V(s_L) enters the
     fitness yet (the buffer holds V_start samples; always in real play).
     """
 
@@ -36,13 +37,13 @@ class LearnedPrior:
     def first_generation(
         self, model: ForwardModel, state: SimState, population: int, horizon: int
     ) -> Rollout:
-        low, high = model.action_low, model.action_high
-
-        def policy(obs: np.ndarray) -> np.ndarray:
-            mean = self.nets.policy_mean(obs)
-            noise = self.rng.standard_normal(mean.shape)
-            return np.clip(mean + self.nets.std * noise, low, high)
-
+        p = self.nets.params
+        policy = GaussianMLPPolicy(
+            layers=tuple((p[f"policy/w{i}"], p[f"policy/b{i}"]) for i in (1, 2, 3)),
+            std=self.nets.std,
+            noise=self.rng.standard_normal((population, horizon, model.action_dim)),
+            leak=LEAK,
+        )
         return model.simulate_policy(state, policy, population, horizon)
 
     def value(self, obs: np.ndarray) -> np.ndarray | None:

@@ -123,6 +123,30 @@ class Rollout:
 ActionSource = Callable[[int, int, np.ndarray, Record], np.ndarray]
 
 
+@dataclass(frozen=True)
+class GaussianMLPPolicy:
+    """A closed-loop policy that the native kernel evaluates itself (p-RHEA's generation 1).
+
+    Sequence i's action at step t is clip(mu(o_t) + std * noise[i, t], low, high), where o_t
+    is the observation of the state before the step and mu a leaky-ReLU MLP given as
+    `layers` = ((W1, b1), (W2, b2), (W3, b3)), W row-major (inputs, outputs); `noise` holds
+    (N, H, action_dim) standard normal draws.
+    """
+
+    layers: tuple[tuple[np.ndarray, np.ndarray], ...]
+    std: np.ndarray
+    noise: np.ndarray
+    leak: float
+
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        h = obs
+        for i, (w, b) in enumerate(self.layers):
+            h = h @ w + b
+            if i < len(self.layers) - 1:
+                h = np.where(h > 0, h, self.leak * h)
+        return h
+
+
 class ForwardModel:
     """Batched, exact simulation of one Gymnasium MuJoCo env (see the module docstring)."""
 
@@ -191,21 +215,38 @@ class ForwardModel:
     def simulate_policy(
         self,
         start: SimState,
-        policy: Callable[[np.ndarray], np.ndarray],
+        policy: Callable[[np.ndarray], np.ndarray] | GaussianMLPPolicy,
         population: int,
         horizon: int,
         record_obs: bool = False,
     ) -> Rollout:
-        """Closed-loop rollouts: at every step `policy(obs (n, obs_dim)) -> actions (n, A)`."""
+        """Closed-loop rollouts: at every step `policy(obs (n, obs_dim)) -> actions (n, A)`,
+        or a `GaussianMLPPolicy`, which the native backend runs without leaving C."""
+        if isinstance(policy, GaussianMLPPolicy):
+            if policy.noise.shape != (population, horizon, self.action_dim):
+                raise ValueError(
+                    f"policy noise must have shape ({population}, {horizon}, "
+                    f"{self.action_dim}), got {policy.noise.shape}"
+                )
+            if self._runs_policy(policy):
+                return self._run(start, population, horizon, None, horizon, record_obs, policy)
 
         def source(t: int, k: int, alive: np.ndarray, last: Record) -> np.ndarray:
             obs = self.task.observation({key: v[alive] for key, v in last.items()})
-            actions = np.asarray(policy(obs), dtype=np.float64)
+            if isinstance(policy, GaussianMLPPolicy):
+                noisy = policy.mean(obs) + policy.std * policy.noise[alive, t]
+                actions = np.clip(noisy, self.action_low, self.action_high)
+            else:
+                actions = np.asarray(policy(obs), dtype=np.float64)
             if not np.all(np.isfinite(actions)):
                 raise ValueError("policy returned NaN or infinite actions")
             return actions[:, None, :]
 
         return self._run(start, population, horizon, source, 1, record_obs)
+
+    def _runs_policy(self, policy: GaussianMLPPolicy) -> bool:
+        """Whether the backend evaluates `policy` itself (`_advance_policy`)."""
+        return False
 
     def _chunk(self, horizon: int) -> int:
         """Env steps per backend call for open-loop sequences; backends stop sequences at
@@ -217,9 +258,10 @@ class ForwardModel:
         start: SimState,
         n: int,
         horizon: int,
-        source: ActionSource,
+        source: ActionSource | None,
         chunk: int,
         record_obs: bool,
+        policy: GaussianMLPPolicy | None = None,
     ) -> Rollout:
         if n < 1 or horizon < 1:
             raise ValueError(f"need at least one sequence of one step, got N={n}, H={horizon}")
@@ -240,9 +282,15 @@ class ForwardModel:
         t = 0
         while t < horizon and alive.size:
             k = min(chunk, horizon - t)
-            a = source(t, k, alive, last)
+            if policy is None:
+                a = source(t, k, alive, last)
+                new_states, rec = self._advance(self._take(states, alive), a)
+            else:  # the backend computes the actions (`_native_policy`)
+                rows = {key: v[alive] for key, v in last.items()}
+                new_states, rec, a = self._advance_policy(
+                    self._take(states, alive), policy, policy.noise[alive, t : t + k], rows
+                )
             actions[alive, t : t + k] = a
-            new_states, rec = self._advance(self._take(states, alive), a)
             self._put(states, alive, new_states)
 
             position = task.position(rec)
@@ -304,6 +352,13 @@ class ForwardModel:
 
     def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
         """Simulate k env steps of m sequences: new states and the record after each step."""
+        raise NotImplementedError
+
+    def _advance_policy(
+        self, states: Any, policy: GaussianMLPPolicy, noise: np.ndarray, last: Record
+    ) -> tuple[Any, Record, np.ndarray]:
+        """Like `_advance`, with the actions computed by the backend from the policy: new
+        states, the record, and the actions (m, k, A)."""
         raise NotImplementedError
 
     def close(self) -> None:
@@ -392,6 +447,7 @@ class NativeModel(ForwardModel):
         self._ctrl_ptr = _addresses([native.field_address(d.ctrl) for d in self._datas])
         self._warm_ptr = _addresses([native.field_address(d.qacc_warmstart) for d in self._datas])
         self._ranges = self._range_columns()
+        self._obs_program = self._observation_program()
         self._job_template = self._job()
         pool = kernel.pool_create(self.threads)
         if not pool:
@@ -419,6 +475,66 @@ class NativeModel(ForwardModel):
             np.array(high, dtype=np.float64),
             np.array(closed, dtype=np.int32),
         )
+
+    def _record_rows(self, rows: np.ndarray) -> Record:
+        """Record rows (..., width) of the kernel as a record."""
+        lead = rows.shape[:-1]
+        return {
+            name: rows[..., start : start + size].reshape(*lead, *shape)
+            for name, shape, start, size in self._layout
+        }
+
+    def _observation_program(self) -> tuple[np.ndarray, ...] | None:
+        """The task's observation as one operation per element on one record column (copy,
+        sin, cos or clip; see `_native.c`), for closed-loop rollouts in the kernel.
+
+        Found by probing `task.observation` and checked on random rows; None where the
+        observation is not of that form (the rollouts then call the policy from Python).
+        """
+        width, rng = self._width, np.random.default_rng(0)
+
+        def observe(rows: np.ndarray) -> np.ndarray:
+            return self.task.observation(self._record_rows(rows))
+
+        base = rng.uniform(-0.9, 0.9, width)
+        nudged = np.repeat(base[None], width, axis=0)
+        nudged[np.arange(width), np.arange(width)] += 0.37
+        depends = observe(nudged) != observe(base[None])  # (column, obs element)
+        if not np.all(depends.sum(axis=0) == 1):
+            return None
+        column = depends.argmax(axis=0).astype(np.int32)
+        # every element depends on one column only: rows of one value give op(value)
+        probes = np.array([-1e6, -25.0, -3.1, -1.0, -0.3, 0.0, 0.2, 0.9, 2.7, 25.0, 1e6])
+        seen = observe(np.repeat(probes[:, None], width, axis=1))  # (probe, obs element)
+        op = np.full(self.obs_dim, -1, dtype=np.int32)
+        low, high = np.full(self.obs_dim, -np.inf), np.full(self.obs_dim, np.inf)
+        for o in range(self.obs_dim):
+            y = seen[:, o]
+            if np.array_equal(y, probes):
+                op[o] = native.OBS_COPY
+            elif np.array_equal(y, np.sin(probes)):
+                op[o] = native.OBS_SIN
+            elif np.array_equal(y, np.cos(probes)):
+                op[o] = native.OBS_COS
+            elif np.array_equal(y, np.clip(probes, y[0], y[-1])):
+                op[o], low[o], high[o] = native.OBS_CLIP, y[0], y[-1]
+            else:
+                return None
+        rows = rng.uniform(-30.0, 30.0, (64, width))
+        values = rows[:, column]
+        ops = {
+            native.OBS_COPY: values,
+            native.OBS_SIN: np.sin(values),
+            native.OBS_COS: np.cos(values),
+            native.OBS_CLIP: np.clip(values, low, high),
+        }
+        expected = np.select([op == key for key in ops], list(ops.values()))
+        if not np.array_equal(observe(rows), expected):
+            return None
+        return column, op, low, high
+
+    def _runs_policy(self, policy: GaussianMLPPolicy) -> bool:
+        return self._obs_program is not None and len(policy.layers) == 3
 
     def _job(self) -> native.Job:
         """The kernel's job with everything that does not change between calls."""
@@ -450,9 +566,61 @@ class NativeModel(ForwardModel):
         )
 
     def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
+        control = np.ascontiguousarray(actions, dtype=np.float64)
+        return self._kernel_run(states, control, None)
+
+    def _advance_policy(
+        self, states: Any, policy: GaussianMLPPolicy, noise: np.ndarray, last: Record
+    ) -> tuple[Any, Record, np.ndarray]:
+        m, k, _ = noise.shape
+        record_in = np.empty((m, self._width))
+        for name, _, start, size in self._layout:
+            record_in[:, start : start + size] = np.reshape(last[name], (m, size))
+        column, op, low, high = self._obs_program
+        (w1, b1), (w2, b2), (w3, b3) = (
+            (np.ascontiguousarray(w, np.float64), np.ascontiguousarray(b, np.float64))
+            for w, b in policy.layers
+        )
+        if w1.shape[0] != self.obs_dim or w3.shape[1] != self.action_dim:
+            raise ValueError("the policy's layers do not fit this env's observation and action")
+        noise = np.ascontiguousarray(noise, dtype=np.float64)
+        std = np.ascontiguousarray(np.broadcast_to(policy.std, (self.action_dim,)), np.float64)
+        scratch = np.empty(self.threads * (self.obs_dim + w1.shape[1] + w2.shape[1]))
+        keep = (record_in, w1, b1, w2, b2, w3, b3, noise, std, scratch)  # alive for the call
+        spec = native.Policy(
+            obs_dim=self.obs_dim,
+            hidden1=w1.shape[1],
+            hidden2=w2.shape[1],
+            action_dim=self.action_dim,
+            obs_column=column.ctypes.data,
+            obs_op=op.ctypes.data,
+            obs_low=low.ctypes.data,
+            obs_high=high.ctypes.data,
+            **{
+                name: a.ctypes.data
+                for name, a in zip(("w1", "b1", "w2", "b2", "w3", "b3"), keep[1:7], strict=True)
+            },
+            std=std.ctypes.data,
+            low=self.action_low.ctypes.data,
+            high=self.action_high.ctypes.data,
+            leak=policy.leak,
+            noise=noise.ctypes.data,
+            record_in=record_in.ctypes.data,
+            scratch=scratch.ctypes.data,
+        )
+        control = np.zeros((m, k, self.action_dim))
+        new_states, rec = self._kernel_run(states, control, spec)
+        del keep
+        if not np.all(np.isfinite(control)):
+            raise ValueError("policy returned NaN or infinite actions")
+        return new_states, rec, control
+
+    def _kernel_run(
+        self, states: Any, control: np.ndarray, policy: native.Policy | None
+    ) -> tuple[Any, Record]:
+        """One kernel call: `control` (m, k, A) is read, or written by `policy`."""
         physics = np.ascontiguousarray(states[0], dtype=np.float64)
         warmstart = np.ascontiguousarray(states[1], dtype=np.float64)
-        control = np.ascontiguousarray(actions, dtype=np.float64)
         m, k, _ = control.shape
         physics_out, warm_out = np.empty_like(physics), np.empty_like(warmstart)
         # Zeros, not garbage: rows after an early stop are never read, but must be finite.
@@ -463,14 +631,11 @@ class NativeModel(ForwardModel):
         job.physics_in, job.warm_in = physics.ctypes.data, warmstart.ctypes.data
         job.ctrl, job.record, job.steps = control.ctypes.data, record.ctypes.data, steps.ctypes.data
         job.physics_out, job.warm_out = physics_out.ctypes.data, warm_out.ctypes.data
+        job.policy = None if policy is None else ctypes.addressof(policy)
         if self._pool is None:
             raise RuntimeError("this forward model was closed")
         self.kernel.pool_run(self._pool, ctypes.byref(job))
-        rec = {
-            name: record[:, :, start : start + size].reshape(m, k, *shape)
-            for name, shape, start, size in self._layout
-        }
-        return (physics_out, warm_out), rec
+        return (physics_out, warm_out), self._record_rows(record)
 
     def close(self) -> None:
         self._finalizer()

@@ -56,7 +56,40 @@ class Job(ctypes.Structure):
         ("warm_ptr", ctypes.c_void_p),
         ("field_ptr", ctypes.c_void_p),
         ("next", ctypes.c_int32),
+        ("policy", ctypes.c_void_p),  # a Policy, or None for open-loop sequences
     ]
+
+
+class Policy(ctypes.Structure):
+    """Mirror of `prhea_policy` in `_native.c` (closed-loop rollouts)."""
+
+    _fields_ = [
+        ("obs_dim", ctypes.c_int32),
+        ("hidden1", ctypes.c_int32),
+        ("hidden2", ctypes.c_int32),
+        ("action_dim", ctypes.c_int32),
+        ("obs_column", ctypes.c_void_p),
+        ("obs_op", ctypes.c_void_p),
+        ("obs_low", ctypes.c_void_p),
+        ("obs_high", ctypes.c_void_p),
+        ("w1", ctypes.c_void_p),
+        ("b1", ctypes.c_void_p),
+        ("w2", ctypes.c_void_p),
+        ("b2", ctypes.c_void_p),
+        ("w3", ctypes.c_void_p),
+        ("b3", ctypes.c_void_p),
+        ("std", ctypes.c_void_p),
+        ("low", ctypes.c_void_p),
+        ("high", ctypes.c_void_p),
+        ("leak", ctypes.c_double),
+        ("noise", ctypes.c_void_p),
+        ("record_in", ctypes.c_void_p),
+        ("scratch", ctypes.c_void_p),
+    ]
+
+
+# The observation program's operations (OBS_* in _native.c).
+OBS_COPY, OBS_SIN, OBS_COS, OBS_CLIP = 0, 1, 2, 3
 
 
 class Kernel:
