@@ -90,3 +90,20 @@ def test_ray_gives_the_same_results_as_the_local_pool(tmp_path):
         local = json.loads(path.read_text())
         ray = json.loads((tmp_path / "ray" / path.relative_to(tmp_path / "local")).read_text())
         assert [e["return"] for e in ray["episodes"]] == [e["return"] for e in local["episodes"]]
+
+
+def test_an_interrupted_job_replays_only_its_unfinished_episodes(tmp_path, monkeypatch):
+    from prhea import play
+    from prhea.experiment import Algo, Job, run_job
+
+    job = Job("Hopper-v5", Algo("rhea-h5", "rhea", horizon=5, generations=2), 0, 3, 10)
+    first = run_job(job, tmp_path / "job", threads=1)
+    # as if the job had been stopped during its third episode
+    (tmp_path / "job" / "results.json").unlink()
+    (tmp_path / "job" / "episodes" / "episode2.json").unlink()
+    played = []
+    real = play.play_episode
+    monkeypatch.setattr(play, "play_episode", lambda *a, **k: played.append(a) or real(*a, **k))
+    again = run_job(job, tmp_path / "job", threads=1)
+    assert len(played) == 1
+    assert [e["return"] for e in again["episodes"]] == [e["return"] for e in first["episodes"]]

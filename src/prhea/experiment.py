@@ -149,6 +149,12 @@ def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
     limit = job.max_steps or (env.spec.max_episode_steps if env.spec else None) or 1000
     episodes = []
     for i in range(job.episodes):
+        # An episode is final once its summary is written (after its trajectory), so an
+        # interrupted job replays only the episodes it had not finished.
+        summary = out / "episodes" / f"episode{i}.json"
+        if summary.exists():
+            episodes.append(json.loads(summary.read_text()))
+            continue
         # evaluation episodes of different training seeds use different env seeds
         seed = 10_000 * (job.seed + 1) + i
         rng = np.random.default_rng(seed)
@@ -156,6 +162,7 @@ def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
         episode = play_episode(env, Planner(model, config, rng, prior), seed, limit)
         episodes.append(episode.summary())
         save_trajectory(out / "episodes" / f"episode{i}.npz", job.task, episode)
+        atomic_write_bytes(summary, json.dumps(episodes[-1]).encode())
     model.close()
     scores = np.array([e["return"] for e in episodes])
     result = {

@@ -8,7 +8,8 @@ log-std 0 (NOTES.md).
 Loss (equation 5): -log p(a* | s) + 0.5 (R* - V(s))^2, averaged over a minibatch. RMSProp
 (lr 3e-3, decay 0.99, eps 1e-5 inside the square root, mean square starting at 1 as in
 TensorFlow 1, which the original used) after clipping the gradient to global norm 0.5. The NT
-updates of a cycle run as one jitted `lax.scan`.
+updates of a cycle run as one jitted `lax.scan` (`train_steps`); `prhea.learner` runs the same
+step in C by default, tested against this one.
 
 Parameters are a flat dict of float32 arrays named like `policy/w1`, so that a checkpoint
 (`prhea.checkpoint`) stores them as named arrays. The planner evaluates the networks in numpy

@@ -16,8 +16,9 @@ class LearnedPrior:
     Generation 1 is NP closed-loop rollouts: at each step the simulated state goes through the
     policy, an action is drawn from N(mean, exp(log_std)^2), clipped to the bounds, and
     simulated (Algorithm 1, line 4). The standard normal draws of all NP x H steps are taken
-    from `rng` up front, so that the native kernel can run the rollouts without Python. `value_active()` says whether V(s_L) enters the
-    fitness yet (the buffer holds V_start samples; always in real play).
+    from `rng` up front, so that the native kernel can run the rollouts without Python.
+    `value_active()` says whether V(s_L) enters the fitness yet (the buffer holds V_start
+    samples; always in real play).
     """
 
     def __init__(

@@ -8,7 +8,8 @@ Three backends share one driver loop (`ForwardModel._run`):
 - `NativeModel`: the 8 paper tasks. A C kernel (`prhea/_native.c`) steps whole batches on a
   persistent thread pool, one MjData per thread, and stops each sequence at its first step
   outside the task's healthy ranges; rewards are computed vectorised from the recorded
-  fields.
+  fields. Closed-loop rollouts of a `GaussianMLPPolicy` (p-RHEA's generation 1) run in the
+  kernel too: it builds each observation from the recorded fields and evaluates the MLP.
 - `ThreadedModel`: the same tasks where the kernel is not built. Python threads call
   `mj_step`, which releases the GIL, one MjData each.
 - `EnvCopyModel`: any other Gymnasium `MujocoEnv` (custom XML or class): exact but slower; it
@@ -285,7 +286,7 @@ class ForwardModel:
             if policy is None:
                 a = source(t, k, alive, last)
                 new_states, rec = self._advance(self._take(states, alive), a)
-            else:  # the backend computes the actions (`_native_policy`)
+            else:  # the backend computes the actions (`_advance_policy`)
                 rows = {key: v[alive] for key, v in last.items()}
                 new_states, rec, a = self._advance_policy(
                     self._take(states, alive), policy, policy.noise[alive, t : t + k], rows
@@ -577,29 +578,29 @@ class NativeModel(ForwardModel):
         for name, _, start, size in self._layout:
             record_in[:, start : start + size] = np.reshape(last[name], (m, size))
         column, op, low, high = self._obs_program
-        (w1, b1), (w2, b2), (w3, b3) = (
-            (np.ascontiguousarray(w, np.float64), np.ascontiguousarray(b, np.float64))
-            for w, b in policy.layers
-        )
-        if w1.shape[0] != self.obs_dim or w3.shape[1] != self.action_dim:
+        # the arrays the kernel reads are locals: alive until the call has returned
+        weights = {
+            name: np.ascontiguousarray(array, dtype=np.float64)
+            for name, array in zip(
+                ("w1", "b1", "w2", "b2", "w3", "b3"), itertools.chain(*policy.layers), strict=True
+            )
+        }
+        hidden1, hidden2 = weights["w1"].shape[1], weights["w2"].shape[1]
+        if weights["w1"].shape[0] != self.obs_dim or weights["w3"].shape[1] != self.action_dim:
             raise ValueError("the policy's layers do not fit this env's observation and action")
         noise = np.ascontiguousarray(noise, dtype=np.float64)
         std = np.ascontiguousarray(np.broadcast_to(policy.std, (self.action_dim,)), np.float64)
-        scratch = np.empty(self.threads * (self.obs_dim + w1.shape[1] + w2.shape[1]))
-        keep = (record_in, w1, b1, w2, b2, w3, b3, noise, std, scratch)  # alive for the call
+        scratch = np.empty(self.threads * (self.obs_dim + hidden1 + hidden2))
         spec = native.Policy(
             obs_dim=self.obs_dim,
-            hidden1=w1.shape[1],
-            hidden2=w2.shape[1],
+            hidden1=hidden1,
+            hidden2=hidden2,
             action_dim=self.action_dim,
             obs_column=column.ctypes.data,
             obs_op=op.ctypes.data,
             obs_low=low.ctypes.data,
             obs_high=high.ctypes.data,
-            **{
-                name: a.ctypes.data
-                for name, a in zip(("w1", "b1", "w2", "b2", "w3", "b3"), keep[1:7], strict=True)
-            },
+            **{name: array.ctypes.data for name, array in weights.items()},
             std=std.ctypes.data,
             low=self.action_low.ctypes.data,
             high=self.action_high.ctypes.data,
@@ -610,7 +611,6 @@ class NativeModel(ForwardModel):
         )
         control = np.zeros((m, k, self.action_dim))
         new_states, rec = self._kernel_run(states, control, spec)
-        del keep
         if not np.all(np.isfinite(control)):
             raise ValueError("policy returned NaN or infinite actions")
         return new_states, rec, control
