@@ -27,14 +27,14 @@
 
 typedef struct {
   int32_t updates, batch, obs_dim, action_dim, hidden;
-  float leak, learning_rate, decay, eps, max_norm;
+  float leak, learning_rate, decay, one_minus_decay, eps, max_norm;
   const float *obs;     /* (updates, batch, obs_dim) */
   const float *actions; /* (updates, batch, action_dim) */
   const float *returns; /* (updates, batch) */
   float *params[2];     /* flat, per network (layout above), updated in place */
   float *nu[2];         /* RMSProp mean squares, same layout, updated in place */
   float *grad[2];       /* scratch: the gradient, same layout */
-  float *scratch[2];    /* scratch: 5 (batch, hidden), 2 (batch, out), (hidden, hidden) */
+  float *scratch[2];    /* scratch: 5 (batch, hidden), 2 (batch, out), hidden x max(hidden, out) */
   float *losses;        /* (updates, 2): policy loss, value loss of each update */
   double square_sum[2][2]; /* [update parity][network] sum of squared gradient entries */
   int32_t nthread;         /* set by prhea_learn: 1 or 2 */
@@ -217,10 +217,11 @@ KERNEL static void apply(prhea_learn_job *j, int net, float clip) {
   int32_t size = in * h + h + h * h + h + h * out + out + (net == POLICY ? out : 0);
   float *p = j->params[net], *nu = j->nu[net];
   const float *g = j->grad[net];
-  const float decay = j->decay, lr = j->learning_rate, eps = j->eps;
+  /* 1 - decay comes rounded from double, as optax's (1 - decay) * g^2 has it */
+  const float decay = j->decay, rest = j->one_minus_decay, lr = j->learning_rate, eps = j->eps;
   for (int32_t i = 0; i < size; i++) {
     float gi = g[i] * clip;
-    nu[i] = (1.0f - decay) * gi * gi + decay * nu[i];
+    nu[i] = rest * gi * gi + decay * nu[i];
     p[i] -= lr * (gi / sqrtf(nu[i] + eps));
   }
 }

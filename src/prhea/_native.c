@@ -94,17 +94,17 @@ static int healthy(const prhea_job *j, const double *row) {
   return 1;
 }
 
-/* out (n) = in (k) w (k, n) + b, then leaky ReLU if leak > 0 */
+/* out (n) = in (k) w (k, n) + b, then the leaky ReLU if `hidden` */
 KERNEL static void layer(const double *restrict in, const double *restrict w,
                          const double *restrict b, double *restrict out, int32_t k_dim,
-                         int32_t n_dim, double leak) {
+                         int32_t n_dim, int hidden, double leak) {
   memcpy(out, b, sizeof(double) * n_dim);
   for (int32_t k = 0; k < k_dim; k++) {
     double a = in[k];
     const double *wk = w + (size_t)k * n_dim;
     for (int32_t n = 0; n < n_dim; n++) out[n] += a * wk[n];
   }
-  if (leak > 0)
+  if (hidden)
     for (int32_t n = 0; n < n_dim; n++) out[n] = out[n] > 0 ? out[n] : leak * out[n];
 }
 
@@ -124,9 +124,9 @@ static void policy_action(const prhea_policy *p, const double *row, const double
     }
     obs[o] = v;
   }
-  layer(obs, p->w1, p->b1, h1, p->obs_dim, p->hidden1, p->leak);
-  layer(h1, p->w2, p->b2, h2, p->hidden1, p->hidden2, p->leak);
-  layer(h2, p->w3, p->b3, action, p->hidden2, p->action_dim, 0);
+  layer(obs, p->w1, p->b1, h1, p->obs_dim, p->hidden1, 1, p->leak);
+  layer(h1, p->w2, p->b2, h2, p->hidden1, p->hidden2, 1, p->leak);
+  layer(h2, p->w3, p->b3, action, p->hidden2, p->action_dim, 0, 0.0);
   for (int32_t a = 0; a < p->action_dim; a++) {
     double v = action[a] + p->std[a] * noise[a];
     action[a] = v < p->low[a] ? p->low[a] : (v > p->high[a] ? p->high[a] : v);

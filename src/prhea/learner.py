@@ -105,6 +105,7 @@ class LearnJob(ctypes.Structure):
         ("leak", ctypes.c_float),
         ("learning_rate", ctypes.c_float),
         ("decay", ctypes.c_float),
+        ("one_minus_decay", ctypes.c_float),
         ("eps", ctypes.c_float),
         ("max_norm", ctypes.c_float),
         ("obs", ctypes.c_void_p),
@@ -166,6 +167,7 @@ class NativeLearner(Learner):
             leak=LEAK,
             learning_rate=c.learning_rate,
             decay=c.rms_decay,
+            one_minus_decay=1.0 - c.rms_decay,
             eps=c.rms_eps,
             max_norm=c.max_grad_norm,
         )
@@ -198,7 +200,7 @@ class NativeLearner(Learner):
 
     def _scratch_size(self, batch: int, net: str) -> int:
         out = self.action_dim if net == "policy" else 1
-        return 5 * batch * HIDDEN + 2 * batch * out + HIDDEN * HIDDEN
+        return 5 * batch * HIDDEN + 2 * batch * out + HIDDEN * max(HIDDEN, out)
 
     def update(
         self, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray

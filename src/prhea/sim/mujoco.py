@@ -306,6 +306,8 @@ class ForwardModel:
             stop = end.any(axis=1)
             steps = np.where(stop, end.argmax(axis=1) + 1, k)
             valid = np.arange(k)[None, :] < steps[:, None]
+            if policy is not None and not np.all(np.isfinite(a[valid])):
+                raise ValueError("policy returned NaN or infinite actions")
             rewards[alive, t : t + k] = np.where(valid, r, 0.0)
             if obs is not None:
                 obs[alive, t : t + k] = np.where(valid[..., None], task.observation(rec), 0.0)
@@ -535,7 +537,9 @@ class NativeModel(ForwardModel):
         return column, op, low, high
 
     def _runs_policy(self, policy: GaussianMLPPolicy) -> bool:
-        return self._obs_program is not None and len(policy.layers) == 3
+        # the kernel writes the policy's actions as the controls
+        fits = self._obs_program is not None and self.model.nu == self.action_dim
+        return fits and len(policy.layers) == 3
 
     def _job(self) -> native.Job:
         """The kernel's job with everything that does not change between calls."""
@@ -585,9 +589,15 @@ class NativeModel(ForwardModel):
                 ("w1", "b1", "w2", "b2", "w3", "b3"), itertools.chain(*policy.layers), strict=True
             )
         }
-        hidden1, hidden2 = weights["w1"].shape[1], weights["w2"].shape[1]
-        if weights["w1"].shape[0] != self.obs_dim or weights["w3"].shape[1] != self.action_dim:
-            raise ValueError("the policy's layers do not fit this env's observation and action")
+        sizes = (self.obs_dim, weights["w1"].shape[-1], weights["w2"].shape[-1], self.action_dim)
+        for i in range(3):
+            w, b = weights[f"w{i + 1}"], weights[f"b{i + 1}"]
+            if w.shape != sizes[i : i + 2] or b.shape != sizes[i + 1 : i + 2]:
+                raise ValueError(
+                    f"the policy's layer {i + 1} has shapes {w.shape} and {b.shape}, expected "
+                    f"{sizes[i : i + 2]} and {sizes[i + 1 : i + 2]}"
+                )
+        hidden1, hidden2 = sizes[1], sizes[2]
         noise = np.ascontiguousarray(noise, dtype=np.float64)
         std = np.ascontiguousarray(np.broadcast_to(policy.std, (self.action_dim,)), np.float64)
         scratch = np.empty(self.threads * (self.obs_dim + hidden1 + hidden2))
@@ -611,8 +621,6 @@ class NativeModel(ForwardModel):
         )
         control = np.zeros((m, k, self.action_dim))
         new_states, rec = self._kernel_run(states, control, spec)
-        if not np.all(np.isfinite(control)):
-            raise ValueError("policy returned NaN or infinite actions")
         return new_states, rec, control
 
     def _kernel_run(
