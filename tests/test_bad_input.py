@@ -70,3 +70,13 @@ def test_non_mujoco_env_is_rejected_by_the_forward_model():
 
     with pytest.raises(UnsupportedEnvError, match="no MuJoCo state"):
         make_forward_model(gym.make("CartPole-v1"))
+
+
+def test_native_learner_without_the_kernel_is_one_line(monkeypatch, capsys):
+    from prhea import cli
+    from prhea.sim import native
+
+    monkeypatch.setattr(native, "load", lambda: None)
+    assert cli.main(["train", "Hopper-v5", "--learner", "native", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--learner jax" in err[0]

@@ -457,8 +457,14 @@ def cmd_play(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     import time
 
+    from prhea.learner import native_available
     from prhea.train import TrainConfig, Trainer
 
+    if args.learner == "native" and not native_available():
+        raise UsageError(
+            "--learner native: the native kernel is not built (reinstall prhea with a C "
+            "compiler), use --learner jax"
+        )
     if args.resume is not None:
         if args.out is not None:
             raise UsageError("--resume continues its own run directory; drop --out")

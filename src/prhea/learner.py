@@ -234,15 +234,20 @@ class NativeLearner(Learner):
         self._pool = None
 
 
+def native_available() -> bool:
+    """Whether the native learning step is built."""
+    kernel = native.load()
+    return kernel is not None and kernel.learn is not None
+
+
 def make_learner(
     params: Params, config: LearnConfig, backend: str = "auto", threads: int = 2
 ) -> Learner:
     """The native learner where the kernel is built (or `backend="native"`), else JAX."""
     if backend not in LEARNERS:
         raise ValueError(f"unknown learner {backend!r}; choose from {', '.join(LEARNERS)}")
-    kernel = native.load() if backend in ("auto", "native") else None
-    if kernel is not None and kernel.learn is not None:
-        return NativeLearner(params, config, kernel, threads)
+    if backend in ("auto", "native") and native_available():
+        return NativeLearner(params, config, native.load(), threads)
     if backend == "native":
         raise ValueError("the native learner is not built (reinstall prhea with a C compiler)")
     return JaxLearner(params, config)
