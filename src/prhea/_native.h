@@ -7,8 +7,8 @@
 #define MAX_THREADS 256
 
 /* Hot loops get an AVX2 + FMA clone beside the baseline one where GCC can build and pick one
- * at load time (x86-64 Linux). */
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+ * at load time (x86-64 Linux with glibc, whose ifuncs do the picking). */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__GLIBC__)
 #define KERNEL __attribute__((target_clones("arch=x86-64-v3", "default")))
 #else
 #define KERNEL
