@@ -38,6 +38,11 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     table = (out / "tables.md").read_text()
     assert "| Hopper-v5 |" in table and "rhea-h20" in table and "prhea-h20" in table
     assert "285 +- 14" in table  # the paper's RHEA H=20 number beside ours
+    elsewhere = tmp_path / "docs" / "results"
+    moved = run_cli("report", str(out), "--out", str(elsewhere), "--no-videos")
+    assert moved.returncode == 0, moved.stderr
+    assert (elsewhere / "tables.md").read_text() == table
+    assert (elsewhere / "curves.png").exists() and (elsewhere / "reward_trace.png").exists()
     assert (out / "curves.png").stat().st_size > 0
     assert (out / "reward_trace.png").stat().st_size > 0  # the grid has no Swimmer: Hopper
     if "offscreen rendering failed" not in report.stderr:

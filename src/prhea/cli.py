@@ -314,11 +314,11 @@ def build_parser() -> argparse.ArgumentParser:
     report = sub.add_parser(
         "report",
         help="write tables, figures and videos for an experiment directory",
-        description="Write into the experiment directory: tables.md (Tables I/II: mean +- "
-        "std over all evaluation episodes of all seeds, the paper's number beside each cell), "
-        "curves.png (Figure 2: training curves), reward_trace.png (Figure 3: rewards over one "
-        "episode) and videos/ (one MP4 per task and algorithm, replayed from the saved "
-        "actions and rendered offscreen; MUJOCO_GL defaults to egl).",
+        description="Write into the experiment directory (or --out DIR): tables.md (Tables "
+        "I/II: mean +- std over all evaluation episodes of all seeds, the paper's number "
+        "beside each cell), curves.png (Figure 2: training curves), reward_trace.png "
+        "(Figure 3: rewards over one episode) and videos/ (one MP4 per task and algorithm, "
+        "replayed from the saved actions and rendered offscreen; MUJOCO_GL defaults to egl).",
     )
     report.add_argument("experiment", type=Path, help="an experiment directory")
     report.add_argument(
@@ -328,6 +328,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     report.add_argument(
         "--no-videos", action="store_true", help="skip the MP4s (they render offscreen)"
+    )
+    report.add_argument(
+        "--out",
+        type=Path,
+        metavar="DIR",
+        default=None,
+        help="write the report into DIR instead (e.g. docs/results); the runs stay where they are",
     )
 
     bench = sub.add_parser(
@@ -553,7 +560,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from prhea.report import write_report
 
-    for path in write_report(args.experiment, args.trace_task, not args.no_videos):
+    for path in write_report(args.experiment, args.trace_task, not args.no_videos, args.out):
         print(path)
     return 0
 

@@ -150,9 +150,11 @@ def reward_trace(experiment: Path, results: list[dict], task: str, out: Path) ->
     return True
 
 
-def videos(experiment: Path, results: list[dict], size: tuple[int, int] = (320, 240)) -> list[Path]:
-    """One MP4 per task and algorithm: its first evaluation episode, replayed from the saved
-    actions (exact, so no planning) and rendered offscreen."""
+def videos(
+    experiment: Path, results: list[dict], out: Path, size: tuple[int, int] = (320, 240)
+) -> list[Path]:
+    """One MP4 per task and algorithm in `out`: its first evaluation episode, replayed from
+    the saved actions (exact, so no planning) and rendered offscreen."""
     import gymnasium as gym
 
     from prhea.play import VideoRecorder
@@ -167,7 +169,7 @@ def videos(experiment: Path, results: list[dict], size: tuple[int, int] = (320, 
             actions, seed = f["actions"], int(f["seed"])
         env = gym.make(r["task"], render_mode="rgb_array", width=size[0], height=size[1])
         env.reset(seed=seed)
-        target = experiment / "videos" / f"{r['task']}-{r['algo']}.mp4"
+        target = out / f"{r['task']}-{r['algo']}.mp4"
         recorder = VideoRecorder(env, target)
         ok = False
         try:
@@ -184,22 +186,28 @@ def videos(experiment: Path, results: list[dict], size: tuple[int, int] = (320, 
 
 
 def write_report(
-    experiment: Path, trace_task: str = "Swimmer-v5", with_videos: bool = True
+    experiment: Path,
+    trace_task: str = "Swimmer-v5",
+    with_videos: bool = True,
+    out: Path | None = None,
 ) -> list[Path]:
+    """Write the report of `experiment` into `out` (default: the experiment directory)."""
     experiment = Path(experiment)
     results = load_results(experiment)
-    written = [experiment / "tables.md"]
+    out = experiment if out is None else Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / "tables.md"]
     atomic_write_bytes(written[0], ("# Results\n\n" + tables(results)).encode())
-    if curves(experiment, experiment / "curves.png"):
-        written.append(experiment / "curves.png")
+    if curves(experiment, out / "curves.png"):
+        written.append(out / "curves.png")
     task = trace_task if any(r["task"] == trace_task for r in results) else results[0]["task"]
-    if reward_trace(experiment, results, task, experiment / "reward_trace.png"):
-        written.append(experiment / "reward_trace.png")
+    if reward_trace(experiment, results, task, out / "reward_trace.png"):
+        written.append(out / "reward_trace.png")
     if with_videos:
         from prhea.play import NoRenderingError
 
         try:
-            written += videos(experiment, results)
+            written += videos(experiment, results, out / "videos")
         except NoRenderingError as exc:
             print(f"prhea: videos skipped: {exc}", file=sys.stderr)
     return written
