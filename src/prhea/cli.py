@@ -169,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="for --algo prhea: a training run directory, a checkpoint .npz file, or "
         "'pretrained' for the weights shipped with prhea (Hopper-v5, InvertedPendulum-v5, "
-        "InvertedDoublePendulum-v5)",
+        "InvertedDoublePendulum-v5, Swimmer-v5)",
     )
     play.add_argument("--episodes", type=_at_least(1), default=1, help="number of episodes to play")
     play.add_argument("--seed", type=_at_least(0), default=0, help="episode i resets with seed + i")
