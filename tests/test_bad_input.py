@@ -72,11 +72,14 @@ def test_non_mujoco_env_is_rejected_by_the_forward_model():
         make_forward_model(gym.make("CartPole-v1"))
 
 
-def test_native_learner_without_the_kernel_is_one_line(monkeypatch, capsys):
+def test_native_learner_without_the_kernel_is_one_line(monkeypatch, capsys, tmp_path):
     from prhea import cli
     from prhea.sim import native
 
     monkeypatch.setattr(native, "load", lambda: None)
-    assert cli.main(["train", "Hopper-v5", "--learner", "native", "--no-progress"]) == 2
+    run_dir = tmp_path / "run"
+    args = ["train", "Hopper-v5", "--learner", "native", "--no-progress", "--out", str(run_dir)]
+    assert cli.main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--learner jax" in err[0]
+    assert not run_dir.exists()  # refused before the run directory is made

@@ -16,7 +16,7 @@ import numpy as np
 # Offscreen rendering (videos) needs a GL backend chosen before MuJoCo loads one.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from prhea.config import LEARNERS, PlannerConfig  # noqa: E402
+from prhea.config import LEARNERS, LearnerUnavailableError, PlannerConfig  # noqa: E402
 from prhea.optim.cmaes import OPTIMIZERS  # noqa: E402
 from prhea.sim.mujoco import BACKENDS, MAX_THREADS, make_env  # noqa: E402
 
@@ -464,14 +464,8 @@ def cmd_play(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     import time
 
-    from prhea.learner import native_available
     from prhea.train import TrainConfig, Trainer
 
-    if args.learner == "native" and not native_available():
-        raise UsageError(
-            "--learner native: the native kernel is not built (reinstall prhea with a C "
-            "compiler), use --learner jax"
-        )
     if args.resume is not None:
         if args.out is not None:
             raise UsageError("--resume continues its own run directory; drop --out")
@@ -628,6 +622,7 @@ def main(argv: list[str] | None = None) -> int:
         OSError,  # unwritable or missing paths given on the command line
         ExperimentError,
         ReportError,
+        LearnerUnavailableError,
     ) as exc:
         print(f"prhea: error: {_one_line(exc)}", file=sys.stderr)
         return 2

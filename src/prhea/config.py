@@ -10,6 +10,10 @@ from prhea.optim.cmaes import OPTIMIZERS
 LEARNERS = ("auto", "native", "jax")
 
 
+class LearnerUnavailableError(ValueError):
+    """The learner asked for is not built on this machine."""
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """One RHEA planning cycle (Algorithm 1, lines 1-21).

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from prhea.config import LEARNERS
+from prhea.config import LEARNERS, LearnerUnavailableError
 from prhea.nets import HIDDEN, LEAK, LearnConfig, Params, make_optimizer, train_steps
 from prhea.sim import native
 
@@ -249,5 +249,8 @@ def make_learner(
     if backend in ("auto", "native") and native_available():
         return NativeLearner(params, config, native.load(), threads)
     if backend == "native":
-        raise ValueError("the native learner is not built (reinstall prhea with a C compiler)")
+        raise LearnerUnavailableError(
+            "the native learner is not built (reinstall prhea with a C compiler); "
+            "use the jax learner (--learner jax)"
+        )
     return JaxLearner(params, config)

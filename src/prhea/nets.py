@@ -27,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from prhea.sim.mujoco import mlp_forward
+
 Params = dict[str, jax.Array]
 
 HIDDEN = 128
@@ -82,11 +84,11 @@ def init_params(key: jax.Array, obs_dim: int, action_dim: int) -> Params:
     return params
 
 
-def _mlp(params: Params, net: str, x: jax.Array, xp=jnp) -> jax.Array:
+def _mlp(params: Params, net: str, x: jax.Array) -> jax.Array:
     h = x @ params[f"{net}/w1"] + params[f"{net}/b1"]
-    h = xp.where(h > 0, h, LEAK * h)
+    h = jnp.where(h > 0, h, LEAK * h)
     h = h @ params[f"{net}/w2"] + params[f"{net}/b2"]
-    h = xp.where(h > 0, h, LEAK * h)
+    h = jnp.where(h > 0, h, LEAK * h)
     return h @ params[f"{net}/w3"] + params[f"{net}/b3"]
 
 
@@ -152,9 +154,14 @@ class NumpyNets:
     def __init__(self, params: Params) -> None:
         self.params = {k: np.asarray(v, dtype=np.float64) for k, v in params.items()}
         self.std = np.exp(self.params["policy/log_std"])
+        self.layers = {
+            net: tuple((self.params[f"{net}/w{i}"], self.params[f"{net}/b{i}"]) for i in (1, 2, 3))
+            for net in ("policy", "value")
+        }
+        """Each net's ((W1, b1), (W2, b2), (W3, b3)), as `GaussianMLPPolicy` takes them."""
 
     def policy_mean(self, obs: np.ndarray) -> np.ndarray:
-        return _mlp(self.params, "policy", obs, xp=np)
+        return mlp_forward(self.layers["policy"], obs, LEAK)
 
     def value(self, obs: np.ndarray) -> np.ndarray:
-        return _mlp(self.params, "value", obs, xp=np)[..., 0]
+        return mlp_forward(self.layers["value"], obs, LEAK)[..., 0]

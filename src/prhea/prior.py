@@ -38,9 +38,8 @@ class LearnedPrior:
     def first_generation(
         self, model: ForwardModel, state: SimState, population: int, horizon: int
     ) -> Rollout:
-        p = self.nets.params
         policy = GaussianMLPPolicy(
-            layers=tuple((p[f"policy/w{i}"], p[f"policy/b{i}"]) for i in (1, 2, 3)),
+            layers=self.nets.layers["policy"],
             std=self.nets.std,
             noise=self.rng.standard_normal((population, horizon, model.action_dim)),
             leak=LEAK,

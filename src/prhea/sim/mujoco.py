@@ -140,12 +140,19 @@ class GaussianMLPPolicy:
     leak: float
 
     def mean(self, obs: np.ndarray) -> np.ndarray:
-        h = obs
-        for i, (w, b) in enumerate(self.layers):
-            h = h @ w + b
-            if i < len(self.layers) - 1:
-                h = np.where(h > 0, h, self.leak * h)
-        return h
+        return mlp_forward(self.layers, obs, self.leak)
+
+
+def mlp_forward(
+    layers: tuple[tuple[np.ndarray, np.ndarray], ...], x: np.ndarray, leak: float
+) -> np.ndarray:
+    """A leaky-ReLU MLP in numpy: `layers` = ((W1, b1), ...), a leaky ReLU after all but the
+    last. `GaussianMLPPolicy`'s Python path and `nets.NumpyNets` both evaluate through it."""
+    for i, (w, b) in enumerate(layers):
+        x = x @ w + b
+        if i < len(layers) - 1:
+            x = np.where(x > 0, x, leak * x)
+    return x
 
 
 class ForwardModel:
