@@ -19,8 +19,9 @@ def run_cli(*args):
 
 def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     out = tmp_path / "exp"
-    result = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out), "--no-progress")
+    result = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out))
     assert result.returncode == 0, result.stderr
+    assert "4/4 jobs done" in result.stderr and "left=0 min" in result.stderr  # progress bar
     finished = sorted(out.glob("*/*/seed*/results.json"))
     assert len(finished) == 4  # 1 task x 2 algorithms x 2 seeds
     for path in finished:
@@ -112,3 +113,27 @@ def test_an_interrupted_job_replays_only_its_unfinished_episodes(tmp_path, monke
     again = run_job(job, tmp_path / "job", threads=1)
     assert len(played) == 1
     assert [e["return"] for e in again["episodes"]] == [e["return"] for e in first["episodes"]]
+
+
+def test_job_cost_and_the_work_its_files_show_done(tmp_path):
+    from prhea.experiment import Algo, Job, job_cost
+
+    # Hopper: D = 5 x 3 = 15, NP = 4 + floor(3 ln 15) = 12; an episode is 10 x 2 x 12 x 5
+    rhea = job_cost(Job("Hopper-v5", Algo("r", "rhea", horizon=5, generations=2), 0, 3, 10))
+    assert (rhea.training, rhea.per_episode, rhea.total) == (0, 1200, 3600)
+    algo = Algo("p", "prhea", horizon=5, generations=2, budget={"Hopper-v5": 30_000})
+    cost = job_cost(Job("Hopper-v5", algo, 0, 3, 10))
+    assert cost.total == 30_000 + 3600
+    folder = tmp_path / "job"
+    assert cost.done(folder) == 0
+    (folder / "train").mkdir(parents=True)
+    (folder / "train" / "progress.csv").write_text("sim_steps,executed_steps\n")
+    assert cost.done(folder) == 0
+    (folder / "train" / "progress.csv").write_text("sim_steps,executed_steps\n9000,40\n21000,90\n")
+    (folder / "episodes").mkdir()
+    (folder / "episodes" / "episode0.json").write_text("{}")
+    assert cost.done(folder) == 21_000 + 1200
+    (folder / "results.json").write_text("{}")
+    assert cost.done(folder) == cost.total
+    # the unknown budget of a task not listed is the paper's
+    assert job_cost(Job("Swimmer-v5", algo, 0, 1, 10)).training == 50_000_000

@@ -375,10 +375,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _progress(total: int | None, desc: str, disable: bool):
+def _progress(total: int | None, desc: str, disable: bool, unit: str = "step"):
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="step", file=sys.stderr, disable=disable, leave=False)
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=disable, leave=False)
 
 
 def cmd_play(args: argparse.Namespace) -> int:
@@ -535,14 +535,15 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     for task in grid.tasks:
         make_env(task).close()  # unknown ids fail here, before any job starts
     out = args.out or Path("experiments") / grid.name
-    bar = _progress(None, f"experiment {grid.name}", args.no_progress)
-    bar.unit = "job"
+    bar = _progress(None, f"experiment {grid.name}", args.no_progress, unit="job")
+    bar.bar_format = "{desc}: {n_fmt}/{total_fmt} jobs done [{elapsed}{postfix}]"
 
     def progress(done: int, running: int, total: int, eta: float) -> None:
         bar.total = total
-        left = "?" if math.isnan(eta) else f"{eta / 60:.1f} min"
+        left = "?" if math.isnan(eta) else f"{eta / 60:.0f} min"
         bar.set_postfix(running=running, left=left, refresh=False)
-        bar.update(done - bar.n)
+        bar.n = done
+        bar.refresh()
 
     results = run_experiment(grid, out, args.workers, progress, args.ray)
     bar.close()

@@ -9,6 +9,7 @@ the machine's cores are split between the concurrent jobs.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import multiprocessing
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from prhea.files import atomic_write_bytes
+from prhea.optim.cmaes import paper_population_size
 from prhea.sim.mujoco import default_threads
 
 
@@ -117,6 +119,69 @@ def jobs_of(grid: Grid) -> list[Job]:
     ]
 
 
+@dataclass(frozen=True)
+class JobCost:
+    """A job's work in simulator steps, estimated up front: its training budget, and each
+    evaluation episode at full length (limit x NG x NP x H; an episode that ends early costs
+    less). It orders the jobs and gives the grid's time left."""
+
+    training: int
+    per_episode: int
+    episodes: int
+
+    @property
+    def total(self) -> int:
+        return self.training + self.episodes * self.per_episode
+
+    def done(self, folder: Path) -> int:
+        """How much of it the job's files under `folder` show finished."""
+        if (folder / "results.json").exists():
+            return self.total
+        played = sum(1 for _ in (folder / "episodes").glob("episode*.json"))
+        trained = min(self.training, _trained_steps(folder / "train"))
+        return trained + min(played, self.episodes) * self.per_episode
+
+
+@functools.cache
+def _task_shape(task: str) -> tuple[int, int]:
+    """(action dim, episode step limit) of a task."""
+    from prhea.sim.mujoco import make_env
+
+    env = make_env(task)
+    try:
+        limit = (env.spec.max_episode_steps if env.spec else None) or 1000
+        return int(np.prod(env.action_space.shape)), int(limit)
+    finally:
+        env.close()
+
+
+def job_cost(job: Job) -> JobCost:
+    from prhea.config import default_budget
+
+    action_dim, limit = _task_shape(job.task)
+    population = paper_population_size(job.algo.horizon * action_dim)
+    per_episode = (job.max_steps or limit) * job.algo.generations * population * job.algo.horizon
+    training = 0
+    if job.algo.kind == "prhea":
+        training = job.algo.budget.get(job.task, 0) or default_budget(job.task)
+    return JobCost(training, per_episode, job.episodes)
+
+
+def _trained_steps(run_dir: Path) -> int:
+    """The simulator steps of a training run's last progress row (0 before its first)."""
+    try:
+        with open(run_dir / "progress.csv", "rb") as f:
+            f.seek(0, 2)
+            f.seek(max(0, f.tell() - 4096))
+            tail = f.read().decode(errors="replace")
+    except OSError:
+        return 0
+    try:
+        return int(tail.strip().splitlines()[-1].split(",")[0])
+    except (IndexError, ValueError):  # no rows yet, only the header
+        return 0
+
+
 def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
     """Train (p-RHEA) and play one job in `out`; returns and writes `results.json`."""
     from prhea.checkpoint import load_params
@@ -181,6 +246,7 @@ def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
     return result
 
 
+PROGRESS_EVERY_S = 10.0  # how often a running grid's progress is refreshed
 STOP_FILE = ".stop"  # written into the experiment directory when the grid is interrupted
 
 
@@ -223,14 +289,18 @@ def run_experiment(
     """Run every unfinished job of `grid` under `out`, `workers` at a time.
 
     With `ray_address` ("local" for a Ray started here), the jobs are Ray tasks of
-    `threads` CPUs each. `progress(done, running, total, eta_seconds)` is called as jobs
-    start and finish."""
+    `threads` CPUs each. The unfinished jobs start in order of their estimated work left,
+    the largest first, so that the grid does not end with one long job running alone.
+    `progress(done, running, total, eta_seconds)` is called as jobs start and finish, and
+    every `PROGRESS_EVERY_S` between; the time left is the estimated work left (`JobCost`,
+    read off the jobs' files) at this run's rate so far, NaN until some work is done."""
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "grid.json", json.dumps(asdict(grid), indent=1).encode())
     jobs = jobs_of(grid)
     cores = default_threads()
     workers = max(1, min(workers or cores, len(jobs)))
     threads = max(1, cores // workers)
+    costs = {job.key: job_cost(job) for job in jobs}
     results: dict[str, dict[str, Any]] = {}
     pending = []
     for job in jobs:
@@ -239,23 +309,27 @@ def run_experiment(
             results[job.key] = json.loads(path.read_text())
         else:
             pending.append(job)
-    total, started = len(jobs), time.perf_counter()
-    finished_now = 0
+    pending.sort(key=lambda j: costs[j.key].total - costs[j.key].done(out / j.key), reverse=True)
+
+    def work_done() -> int:
+        return sum(costs[job.key].done(out / job.key) for job in jobs)
+
+    total_work, done_at_start = sum(c.total for c in costs.values()), work_done()
+    started = time.perf_counter()
 
     def report(running: int) -> None:
         if progress is None:
             return
-        elapsed = time.perf_counter() - started
-        rate = finished_now / elapsed if finished_now else 0.0  # jobs per second, this run
-        eta = (total - len(results)) / rate if rate else math.nan
-        progress(len(results), running, total, eta)
+        done = work_done()
+        rate = (done - done_at_start) / (time.perf_counter() - started)  # steps/s, this run
+        eta = (total_work - done) / rate if rate > 0 else math.nan
+        progress(len(results), running, len(jobs), eta)
 
     report(0)
     if ray_address is not None:
-        for job, result in _run_on_ray(pending, out, threads, ray_address):
+        for job, result in _run_on_ray(pending, out, threads, ray_address, report):
             results[job.key] = result
-            finished_now += 1
-            report(0)
+        report(0)
         return [results[job.key] for job in jobs]
     # spawn, not fork: the parent may hold MuJoCo or JAX threads
     context = multiprocessing.get_context("spawn")
@@ -270,11 +344,12 @@ def run_experiment(
         try:
             while remaining:
                 report(min(workers, len(remaining)))
-                done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+                done, remaining = wait(
+                    remaining, timeout=PROGRESS_EVERY_S, return_when=FIRST_COMPLETED
+                )
                 for future in done:
                     job = futures[future]
                     results[job.key] = future.result()
-                    finished_now += 1
         except BaseException:
             # Ctrl-C reaches the workers too: running trainings checkpoint and stop. Jobs
             # not yet started must not start, which the stop file tells the workers.
@@ -287,8 +362,11 @@ def run_experiment(
     return [results[job.key] for job in jobs]
 
 
-def _run_on_ray(jobs: list[Job], out: Path, threads: int, address: str):
-    """Yield (job, result) as Ray tasks finish; each task's files are written under `out`."""
+def _run_on_ray(
+    jobs: list[Job], out: Path, threads: int, address: str, report: Callable[[int], None]
+):
+    """Yield (job, result) as Ray tasks finish; each task's files are written under `out`.
+    A Ray task's files come back only when it finishes, so the work left counts whole jobs."""
     try:
         import ray
     except ImportError:
@@ -305,8 +383,12 @@ def _run_on_ray(jobs: list[Job], out: Path, threads: int, address: str):
             files = _read_tree(folder) if folder.exists() else {}
             refs[task.remote(job, files, threads)] = job
         remaining = list(refs)
+        slots = max(1, int(ray.cluster_resources().get("CPU", threads)) // threads)
         while remaining:
-            done, remaining = ray.wait(remaining, num_returns=1)
+            report(min(len(remaining), slots))
+            done, remaining = ray.wait(remaining, num_returns=1, timeout=PROGRESS_EVERY_S)
+            if not done:
+                continue
             job = refs[done[0]]
             result, files = ray.get(done[0])
             _write_tree(out / job.key, files)
