@@ -21,7 +21,7 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     out = tmp_path / "exp"
     result = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out))
     assert result.returncode == 0, result.stderr
-    assert "4/4 jobs done" in result.stderr and "left=0 min" in result.stderr  # progress bar
+    assert "4/4 jobs done" in result.stderr and "left=0 s" in result.stderr  # progress bar
     finished = sorted(out.glob("*/*/seed*/results.json"))
     assert len(finished) == 4  # 1 task x 2 algorithms x 2 seeds
     for path in finished:

@@ -375,10 +375,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _progress(total: int | None, desc: str, disable: bool, unit: str = "step"):
+def _progress(total: int | None, desc: str, disable: bool, **options):
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=disable, leave=False)
+    options.setdefault("unit", "step")
+    return tqdm(total=total, desc=desc, file=sys.stderr, disable=disable, leave=False, **options)
+
+
+def _duration(seconds: float) -> str:
+    """A time left as a person reads it: 40 s, 25 min, 3 h 05 min."""
+    if math.isnan(seconds):
+        return "?"
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    hours, minutes = divmod(round(seconds / 60), 60)
+    return f"{hours} h {minutes:02d} min"
 
 
 def cmd_play(args: argparse.Namespace) -> int:
@@ -535,13 +548,16 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     for task in grid.tasks:
         make_env(task).close()  # unknown ids fail here, before any job starts
     out = args.out or Path("experiments") / grid.name
-    bar = _progress(None, f"experiment {grid.name}", args.no_progress, unit="job")
-    bar.bar_format = "{desc}: {n_fmt}/{total_fmt} jobs done [{elapsed}{postfix}]"
+    bar = _progress(
+        len(grid.tasks) * len(grid.algos) * len(grid.seeds),
+        f"experiment {grid.name}",
+        args.no_progress,
+        bar_format="{desc}: {n_fmt}/{total_fmt} jobs done [{elapsed}{postfix}]",
+    )
 
     def progress(done: int, running: int, total: int, eta: float) -> None:
         bar.total = total
-        left = "?" if math.isnan(eta) else f"{eta / 60:.0f} min"
-        bar.set_postfix(running=running, left=left, refresh=False)
+        bar.set_postfix({"running": running, "left": _duration(eta)}, refresh=False)
         bar.n = done
         bar.refresh()
 
