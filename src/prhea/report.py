@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -89,8 +90,14 @@ def curves(experiment: Path, out: Path) -> bool:
             runs.setdefault(task, []).append((x, y))
     if not runs:
         return False
-    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 3.8), squeeze=False)
-    for ax, (task, series) in zip(axes[0], sorted(runs.items()), strict=True):
+    ncols = 2 if len(runs) == 4 else min(len(runs), 3)
+    nrows = math.ceil(len(runs) / ncols)
+    fig, axes = plt.subplots(
+        nrows, ncols, figsize=(5.5 * ncols, 4 * nrows), squeeze=False, layout="constrained"
+    )
+    for ax in axes.flat[len(runs) :]:
+        ax.set_visible(False)
+    for ax, (task, series) in zip(axes.flat, sorted(runs.items()), strict=False):
         end = min(x[-1] for x, _ in series)
         grid = np.linspace(0, end, 100)
         curves_ = np.array([np.interp(grid, x, y) for x, y in series])
