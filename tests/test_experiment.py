@@ -137,3 +137,33 @@ def test_job_cost_and_the_work_its_files_show_done(tmp_path):
     assert cost.done(folder) == cost.total
     # the unknown budget of a task not listed is the paper's
     assert job_cost(Job("Swimmer-v5", algo, 0, 1, 10)).training == 50_000_000
+
+
+def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
+    from prhea.report import tables
+
+    def result(algo, kind, horizon, generations, seed, returns):
+        episodes = [{"return": r} for r in returns]
+        return dict(
+            task="Hopper-v5", algo=algo, kind=kind, seed=seed, horizon=horizon,
+            generations=generations, episodes=episodes,
+        )  # fmt: skip
+
+    text = tables(
+        [
+            result("rhea-h20", "rhea", 20, 20, 0, [300.0, 310.0]),
+            result("rhea-h20", "rhea", 20, 20, 1, [320.0, 330.0]),
+            result("prhea-short", "prhea", 20, 2, 0, [1000.0]),
+        ]
+    )
+    table_1, table_2, ours = text.split("## ")[1:]
+    assert table_1.startswith("Table I") and table_2.startswith("Table II")
+    row = next(line for line in table_1.splitlines() if line.startswith("| Hopper-v5"))
+    # RHEA H=20: mean +- std over both seeds' episodes, beside Table I's 285 +- 14
+    assert "| 315.0 +- 11.2 (2 seeds, 4 episodes) | 285 +- 14 |" in row
+    assert "| not in this grid | 439 +- 82 |" in row  # RHEA H=50 was not run
+    row = next(line for line in table_2.splitlines() if line.startswith("| Hopper-v5"))
+    # p-RHEA with NG=2 is not the paper's setting: its number is not put beside the paper's
+    assert row.endswith("| not in this grid | 2795 +- 727 |")
+    assert "not run by prhea | 2316 +- 796" in row  # PPO2, the paper's only
+    assert "| 1000.0 +- 0.0 (1 seed, 1 episode) | - |" in ours

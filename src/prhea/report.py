@@ -12,27 +12,45 @@ import numpy as np
 
 from prhea.files import atomic_write_bytes, save_png
 
-# The paper's numbers (its -v2 tasks), for reference beside ours.
+# The paper's numbers (its -v2 tasks, Tables I and II), for reference beside ours. PPO2 is
+# the paper's comparison from OpenAI Baselines; prhea does not run it.
 PAPER = {
-    "rhea-h20": {
+    "RHEA H=20": {
         "Ant-v5": "4891 +- 75", "HalfCheetah-v5": "6857 +- 379", "Hopper-v5": "285 +- 14",
         "Humanoid-v5": "716 +- 113", "InvertedPendulum-v5": "321 +- 257",
         "InvertedDoublePendulum-v5": "607 +- 118", "Swimmer-v5": "43 +- 2",
         "Walker2d-v5": "182 +- 39",
     },
-    "rhea-h50": {
+    "RHEA H=50": {
         "Ant-v5": "2681 +- 299", "HalfCheetah-v5": "17586 +- 1481", "Hopper-v5": "439 +- 82",
         "Humanoid-v5": "2135 +- 1064", "InvertedPendulum-v5": "1000 +- 0",
         "InvertedDoublePendulum-v5": "3056 +- 1828", "Swimmer-v5": "52 +- 4",
         "Walker2d-v5": "1089 +- 560",
     },
-    "prhea-h20": {
+    "PPO2": {
+        "Ant-v5": "897 +- 315", "HalfCheetah-v5": "1669 +- 438", "Hopper-v5": "2316 +- 796",
+        "Humanoid-v5": "615 +- 110", "InvertedPendulum-v5": "809 +- 88",
+        "InvertedDoublePendulum-v5": "7103 +- 1567", "Swimmer-v5": "111 +- 3",
+        "Walker2d-v5": "3425 +- 768",
+    },
+    "p-RHEA H=20": {
         "Ant-v5": "3229 +- 202", "HalfCheetah-v5": "3162 +- 411", "Hopper-v5": "2795 +- 727",
         "Humanoid-v5": "4531 +- 878", "InvertedPendulum-v5": "1000 +- 0",
         "InvertedDoublePendulum-v5": "9344 +- 3", "Swimmer-v5": "138 +- 4",
         "Walker2d-v5": "3901 +- 639",
     },
 }  # fmt: skip
+
+# Which of a grid's algorithms is which column of the paper's: (kind, horizon, generations).
+PAPER_SETTINGS = {
+    ("rhea", 20, 20): "RHEA H=20",
+    ("rhea", 50, 50): "RHEA H=50",
+    ("prhea", 20, 5): "p-RHEA H=20",
+}
+PAPER_TABLES = (
+    ("Table I: RHEA with different horizons", ("RHEA H=20", "RHEA H=50")),
+    ("Table II: p-RHEA and two comparison algorithms", ("RHEA H=50", "PPO2", "p-RHEA H=20")),
+)
 
 
 class ReportError(ValueError):
@@ -53,12 +71,50 @@ def load_results(experiment: Path) -> list[dict]:
     return results
 
 
+def paper_column(result: dict) -> str | None:
+    """The paper's column that a job's settings reproduce, if any."""
+    return PAPER_SETTINGS.get((result["kind"], result["horizon"], result["generations"]))
+
+
+def _cell(runs: list[dict]) -> str:
+    """mean +- std over all evaluation episodes of all seeds."""
+    if not runs:
+        return "not in this grid"
+    scores = np.array([e["return"] for r in runs for e in r["episodes"]])
+    return (
+        f"{scores.mean():.1f} +- {scores.std():.1f} "
+        f"({_count(len(runs), 'seed')}, {_count(scores.size, 'episode')})"
+    )
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("s" if n != 1 else "")
+
+
 def tables(results: list[dict]) -> str:
-    """Markdown: one row per task, one column per algorithm, mean +- std over all episodes
-    of all seeds, with the paper's number beside it."""
+    """Markdown: Tables I and II in the paper's layout (one row per task of the grid; ours
+    beside the paper's for each of its columns), then every algorithm of the grid."""
     tasks = list(dict.fromkeys(r["task"] for r in results))
+    sections = []
+    for title, columns in PAPER_TABLES:
+        lines = [
+            f"## {title}",
+            "",
+            "| task | " + " | ".join(f"{c} (ours) | {c} (paper)" for c in columns) + " |",
+            "|---|" + "---|---|" * len(columns),
+        ]
+        for task in tasks:
+            cells = []
+            for column in columns:
+                runs = [r for r in results if r["task"] == task and paper_column(r) == column]
+                ours = "not run by prhea" if column == "PPO2" else _cell(runs)
+                cells.append(f"{ours} | {PAPER[column].get(task, '-')}")
+            lines.append(f"| {task} | " + " | ".join(cells) + " |")
+        sections.append("\n".join(lines))
     algos = list(dict.fromkeys(r["algo"] for r in results))
     lines = [
+        "## Every algorithm of this grid",
+        "",
         "| task | " + " | ".join(f"{a} | paper" for a in algos) + " |",
         "|---|" + "---|---|" * len(algos),
     ]
@@ -66,11 +122,21 @@ def tables(results: list[dict]) -> str:
         cells = []
         for algo in algos:
             runs = [r for r in results if r["task"] == task and r["algo"] == algo]
-            scores = np.array([e["return"] for r in runs for e in r["episodes"]])
-            ours = f"{scores.mean():.1f} +- {scores.std():.1f} ({len(runs)} seeds)" if runs else "-"
-            cells.append(f"{ours} | {PAPER.get(algo, {}).get(task, '-')}")
+            column = paper_column(runs[0]) if runs else None
+            paper = PAPER[column].get(task, "-") if column else "-"
+            cells.append(f"{_cell(runs) if runs else '-'} | {paper}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    sections.append("\n".join(lines))
+    settings = "; ".join(
+        f"{a}: {r['kind']} H={r['horizon']} NG={r['generations']}"
+        for a, r in {r["algo"]: r for r in results}.items()
+    )
+    note = (
+        "Mean +- std over all evaluation episodes of all training seeds. The paper's numbers "
+        "are for the -v2 tasks, over 5 runs (Table I) and 25 episodes (Table II); a paper "
+        f"column shows ours only where the settings match it. Settings: {settings}."
+    )
+    return "\n\n".join([note, *sections]) + "\n"
 
 
 def curves(experiment: Path, out: Path) -> bool:
@@ -102,8 +168,7 @@ def curves(experiment: Path, out: Path) -> bool:
         grid = np.linspace(0, end, 100)
         curves_ = np.array([np.interp(grid, x, y) for x, y in series])
         mean, std = curves_.mean(0), curves_.std(0)
-        seeds = f"{len(series)} seed" + ("s" if len(series) > 1 else "")
-        ax.plot(grid / 1e6, mean, label=f"p-RHEA, mean of {seeds}")
+        ax.plot(grid / 1e6, mean, label=f"p-RHEA, mean of {_count(len(series), 'seed')}")
         ax.fill_between(grid / 1e6, mean - std, mean + std, alpha=0.25, label="+- 1 std")
         ax.set_title(f"{task}: p-RHEA training")
         ax.set_xlabel("simulator steps (millions)")
