@@ -1,6 +1,7 @@
 """`prhea experiment` and `prhea report` on a tiny grid."""
 
 import json
+import math
 import subprocess
 import sys
 import time
@@ -115,28 +116,83 @@ def test_an_interrupted_job_replays_only_its_unfinished_episodes(tmp_path, monke
     assert [e["return"] for e in again["episodes"]] == [e["return"] for e in first["episodes"]]
 
 
-def test_job_cost_and_the_work_its_files_show_done(tmp_path):
+def test_job_cost_bounds_the_simulator_steps_of_a_job(tmp_path):
     from prhea.experiment import Algo, Job, job_cost
 
     # Hopper: D = 5 x 3 = 15, NP = 4 + floor(3 ln 15) = 12; an episode is 10 x 2 x 12 x 5
     rhea = job_cost(Job("Hopper-v5", Algo("r", "rhea", horizon=5, generations=2), 0, 3, 10))
-    assert (rhea.training, rhea.per_episode, rhea.total) == (0, 1200, 3600)
+    assert (rhea.training, rhea.episode_bound, rhea.episodes) == (0, 1200, 3)
     algo = Algo("p", "prhea", horizon=5, generations=2, budget={"Hopper-v5": 30_000})
-    cost = job_cost(Job("Hopper-v5", algo, 0, 3, 10))
-    assert cost.total == 30_000 + 3600
-    folder = tmp_path / "job"
-    assert cost.done(folder) == 0
-    (folder / "train").mkdir(parents=True)
-    (folder / "train" / "progress.csv").write_text("sim_steps,executed_steps\n")
-    assert cost.done(folder) == 0
-    (folder / "train" / "progress.csv").write_text("sim_steps,executed_steps\n9000,40\n21000,90\n")
-    (folder / "episodes").mkdir()
-    (folder / "episodes" / "episode0.json").write_text("{}")
-    assert cost.done(folder) == 21_000 + 1200
-    (folder / "results.json").write_text("{}")
-    assert cost.done(folder) == cost.total
-    # the unknown budget of a task not listed is the paper's
+    assert job_cost(Job("Hopper-v5", algo, 0, 3, 10)).training == 30_000
+    # a task the grid gives no budget gets the paper's
     assert job_cost(Job("Swimmer-v5", algo, 0, 1, 10)).training == 50_000_000
+    # once the job has a training run, its saved budget counts: a resumed run keeps it
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "config.json").write_text(json.dumps({"config": {"budget": 40_000}}))
+    assert job_cost(Job("Hopper-v5", algo, 0, 3, 10), tmp_path).training == 40_000
+
+
+def test_trained_steps_ignore_a_row_being_written(tmp_path):
+    from prhea.experiment import _trained_steps
+
+    path = tmp_path / "progress.csv"
+    assert _trained_steps(tmp_path) == 0  # no run yet
+    path.write_text("sim_steps,executed_steps\n")
+    assert _trained_steps(tmp_path) == 0
+    path.write_text("sim_steps,executed_steps\n9000,40\n21")
+    assert _trained_steps(tmp_path) == 9000
+    path.write_text("sim_steps,executed_steps\n" + "".join(f"{i},1\n" for i in range(0, 10**6, 7)))
+    assert _trained_steps(tmp_path) == 999_999  # the last whole row, read from the tail
+
+
+def test_time_left_from_the_jobs_files(tmp_path):
+    from prhea.experiment import Algo, Job, TimeLeft
+
+    def play(folder, i, sim_steps):
+        (folder / "episodes").mkdir(parents=True, exist_ok=True)
+        (folder / "episodes" / f"episode{i}.json").write_text(json.dumps({"sim_steps": sim_steps}))
+
+    out, now = tmp_path, [0.0]
+    algo = Algo("r", "rhea", horizon=5, generations=2)
+    jobs = [Job("Hopper-v5", algo, seed, 3, 10) for seed in (0, 1)]  # 1200 steps at most
+    time_left = TimeLeft(jobs, out, clock=lambda: now[0])
+    w = time_left.step_seconds["Hopper-v5"]  # seconds per simulator step
+    done, left = time_left.work()
+    assert done == 0 and left == {j.key: pytest.approx(3 * 1200 * w) for j in jobs}
+    assert math.isnan(time_left.seconds(slots=2))  # no work done in this run yet
+    # seed 0 played one episode that ended early, in 10 s: the other five are expected
+    # to cost as much, the mean of this task and algorithm's episodes
+    play(out / jobs[0].key, 0, 300)
+    now[0] = 10.0
+    done, left = time_left.work()
+    assert done == pytest.approx(300 * w)
+    assert left[jobs[0].key] == pytest.approx(2 * 300 * w)
+    assert left[jobs[1].key] == pytest.approx(3 * 300 * w)
+    rate = 300 * w / 10.0
+    # the work left at that rate would take 50 s, but seed 1's alone takes 60 s on one
+    # of the two workers
+    assert 5 * 300 * w / rate == pytest.approx(50.0)
+    assert time_left.seconds(slots=2) == pytest.approx(60.0)
+    # seed 1 finished: the rest is one job, on one of the two workers that made the rate
+    (out / jobs[1].key).mkdir(parents=True)
+    (out / jobs[1].key / "results.json").write_text(
+        json.dumps({"episodes": [{"sim_steps": 300}] * 3})
+    )
+    now[0] = 20.0
+    assert time_left.seconds(slots=2) == pytest.approx(20.0)  # 600 w at (1200 w / 20 s) / 2
+    (out / jobs[0].key / "results.json").write_text(json.dumps({"episodes": []}))
+    assert time_left.seconds(slots=2) == 0.0  # all finished
+
+
+@pytest.mark.parametrize(
+    ("seconds", "text"),
+    [(math.nan, "?"), (4.4, "4 s"), (89.4, "89 s"), (90, "2 min"), (5399, "90 min"),
+     (5400, "1 h 30 min"), (11_100, "3 h 05 min")],
+)  # fmt: skip
+def test_time_left_reads_like_a_duration(seconds, text):
+    from prhea.cli import _duration
+
+    assert _duration(seconds) == text
 
 
 def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():

@@ -86,3 +86,14 @@ def test_unknown_learner_is_rejected():
     params, _ = problem(4, 1, 8)
     with pytest.raises(ValueError, match="unknown learner"):
         make_learner(params, LearnConfig(), "torch")
+
+
+def test_asking_for_the_native_learner_without_the_kernel_is_a_clear_error(monkeypatch):
+    from prhea.config import LearnerUnavailableError
+
+    params, _ = problem(3, 2, 4)
+    monkeypatch.setattr(native, "load", lambda: None)
+    with pytest.raises(LearnerUnavailableError, match="not built"):
+        make_learner(params, LearnConfig(), "native")
+    assert issubclass(LearnerUnavailableError, ValueError)
+    assert isinstance(make_learner(params, LearnConfig(), "auto"), JaxLearner)  # the fallback

@@ -556,7 +556,6 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     )
 
     def progress(done: int, running: int, total: int, eta: float) -> None:
-        bar.total = total
         bar.set_postfix({"running": running, "left": _duration(eta)}, refresh=False)
         bar.n = done
         bar.refresh()

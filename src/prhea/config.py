@@ -11,7 +11,8 @@ LEARNERS = ("auto", "native", "jax")
 
 
 class LearnerUnavailableError(ValueError):
-    """The learner asked for is not built on this machine."""
+    """The learner asked for is not built on this machine (raised by `prhea.learner`; here
+    so that the CLI can catch it without importing JAX)."""
 
 
 @dataclass(frozen=True)

@@ -121,54 +121,83 @@ def jobs_of(grid: Grid) -> list[Job]:
 
 @dataclass(frozen=True)
 class JobCost:
-    """A job's work in simulator steps, estimated up front: its training budget, and each
-    evaluation episode at full length (limit x NG x NP x H; an episode that ends early costs
-    less). It orders the jobs and gives the grid's time left."""
+    """A job's work in simulator steps, known up front: its training budget, and the bound of
+    one evaluation episode, at full length (limit x NG x NP x H)."""
 
     training: int
-    per_episode: int
+    episode_bound: int
     episodes: int
 
-    @property
-    def total(self) -> int:
-        return self.training + self.episodes * self.per_episode
 
-    def done(self, folder: Path) -> int:
-        """How much of it the job's files under `folder` show finished."""
-        if (folder / "results.json").exists():
-            return self.total
-        played = sum(1 for _ in (folder / "episodes").glob("episode*.json"))
-        trained = min(self.training, _trained_steps(folder / "train"))
-        return trained + min(played, self.episodes) * self.per_episode
+@dataclass(frozen=True)
+class JobFiles:
+    """What a job's files show done: training steps and each finished episode's steps."""
+
+    finished: bool
+    trained: int
+    played: tuple[int, ...]
+
+
+def _episode_limit(job: Job, spec: Any) -> int:
+    """The steps an evaluation episode of `job` may last (`spec`: the env's)."""
+    return job.max_steps or (spec.max_episode_steps if spec else None) or 1000
 
 
 @functools.cache
-def _task_shape(task: str) -> tuple[int, int]:
-    """(action dim, episode step limit) of a task."""
+def _task_facts(task: str) -> tuple[int, Any, float]:
+    """(action dim, the env's spec, CPU seconds per env step of raw MuJoCo on one core)."""
+    import mujoco
+
     from prhea.sim.mujoco import make_env
 
     env = make_env(task)
     try:
-        limit = (env.spec.max_episode_steps if env.spec else None) or 1000
-        return int(np.prod(env.action_space.shape)), int(limit)
+        model, data, skip = env.unwrapped.model, env.unwrapped.data, env.unwrapped.frame_skip
+        best = math.inf
+        for _ in range(3):  # CPU time, the fastest of three, so that a busy machine counts less
+            env.reset(seed=0)
+            started, steps = time.thread_time(), 0
+            while time.thread_time() - started < 0.005:
+                mujoco.mj_step(model, data, nstep=skip)
+                steps += 1
+            best = min(best, (time.thread_time() - started) / steps)
+        return int(np.prod(env.action_space.shape)), env.spec, best
     finally:
         env.close()
 
 
-def job_cost(job: Job) -> JobCost:
+def job_cost(job: Job, folder: Path | None = None) -> JobCost:
+    """The simulator steps `job` will spend at most: its training budget (the one saved in
+    `folder`'s training run once there is one, which a resumed run keeps) and its episodes."""
     from prhea.config import default_budget
 
-    action_dim, limit = _task_shape(job.task)
+    action_dim, spec, _ = _task_facts(job.task)
     population = paper_population_size(job.algo.horizon * action_dim)
-    per_episode = (job.max_steps or limit) * job.algo.generations * population * job.algo.horizon
+    episode_bound = _episode_limit(job, spec) * job.algo.generations * population
     training = 0
     if job.algo.kind == "prhea":
-        training = job.algo.budget.get(job.task, 0) or default_budget(job.task)
-    return JobCost(training, per_episode, job.episodes)
+        budget = job.algo.budget.get(job.task, 0)
+        if folder is not None and (folder / "train" / "config.json").exists():
+            saved = json.loads((folder / "train" / "config.json").read_text())
+            budget = int(saved["config"]["budget"])
+        training = budget or default_budget(job.task)
+    return JobCost(training, episode_bound * job.algo.horizon, job.episodes)
+
+
+def read_job_files(folder: Path) -> JobFiles:
+    """A job folder's progress; a folder that does not exist yet shows nothing done."""
+    results = folder / "results.json"
+    if results.exists():
+        played = tuple(e["sim_steps"] for e in json.loads(results.read_text())["episodes"])
+        return JobFiles(True, _trained_steps(folder / "train"), played)
+    played = []
+    for path in sorted((folder / "episodes").glob("episode*.json")):
+        played.append(int(json.loads(path.read_text())["sim_steps"]))
+    return JobFiles(False, _trained_steps(folder / "train"), tuple(played))
 
 
 def _trained_steps(run_dir: Path) -> int:
-    """The simulator steps of a training run's last progress row (0 before its first)."""
+    """The simulator steps of a training run's last whole progress row (0 before its first)."""
     try:
         with open(run_dir / "progress.csv", "rb") as f:
             f.seek(0, 2)
@@ -176,10 +205,71 @@ def _trained_steps(run_dir: Path) -> int:
             tail = f.read().decode(errors="replace")
     except OSError:
         return 0
-    try:
-        return int(tail.strip().splitlines()[-1].split(",")[0])
-    except (IndexError, ValueError):  # no rows yet, only the header
-        return 0
+    rows = tail.split("\n")[:-1]  # what follows the last newline is a row being written
+    for row in reversed(rows):
+        try:
+            return int(row.split(",")[0])
+        except ValueError:  # the header, or a piece cut by the 4 KiB window
+            continue
+    return 0
+
+
+class TimeLeft:
+    """A running grid's time left, from its jobs' files.
+
+    Work is counted in seconds of raw MuJoCo on one core: simulator steps times the task's
+    measured cost per step, so that a Humanoid step weighs more than a Swimmer step. An
+    evaluation episode not yet played is expected to cost what the finished episodes of the
+    same task and algorithm cost on average (Hopper's RHEA episodes end early), else its
+    full-length bound. The rate is this run's work done per second; the time left is the
+    work left at that rate, but no less than the largest job's work left on one of the
+    `slots` parallel workers that made the rate, which is how a grid ends."""
+
+    def __init__(self, jobs: list[Job], out: Path, clock=time.perf_counter) -> None:
+        self.jobs, self.out, self.clock = jobs, out, clock
+        self.costs = {job.key: job_cost(job, out / job.key) for job in jobs}
+        self.step_seconds = {job.task: _task_facts(job.task)[2] for job in jobs}
+        self._finished: dict[str, JobFiles] = {}
+        self.started = clock()
+        self.done_at_start, _ = self.work()
+
+    def files(self, job: Job) -> JobFiles:
+        if job.key in self._finished:
+            return self._finished[job.key]
+        files = read_job_files(self.out / job.key)
+        if files.finished:
+            self._finished[job.key] = files
+        return files
+
+    def work(self) -> tuple[float, dict[str, float]]:
+        """(work done, each job's work left), in seconds of raw MuJoCo on one core."""
+        files = {job.key: self.files(job) for job in self.jobs}
+        played: dict[tuple[str, str], list[int]] = {}
+        for job in self.jobs:
+            played.setdefault((job.task, job.algo.name), []).extend(files[job.key].played)
+        done, left = 0.0, {}
+        for job in self.jobs:
+            cost, f, weight = self.costs[job.key], files[job.key], self.step_seconds[job.task]
+            trained = min(f.trained, cost.training)
+            done += weight * (trained + sum(f.played))
+            if f.finished:
+                left[job.key] = 0.0
+                continue
+            seen = played[(job.task, job.algo.name)]
+            per_episode = float(np.mean(seen)) if seen else cost.episode_bound
+            episodes_left = max(0, cost.episodes - len(f.played))
+            left[job.key] = weight * (cost.training - trained + episodes_left * per_episode)
+        return done, left
+
+    def seconds(self, slots: int) -> float:
+        """The estimated time left; NaN until some work has been done in this run."""
+        done, left = self.work()
+        if not any(left.values()):
+            return 0.0
+        rate = (done - self.done_at_start) / max(self.clock() - self.started, 1e-9)
+        if rate <= 0:
+            return math.nan
+        return max(sum(left.values()) / rate, max(left.values()) * slots / rate)
 
 
 def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
@@ -211,7 +301,7 @@ def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
     if job.algo.kind == "prhea":
         params = load_params(run_dir, job.task, model.obs_dim, model.action_dim)
     config = PlannerConfig(horizon=job.algo.horizon, generations=job.algo.generations)
-    limit = job.max_steps or (env.spec.max_episode_steps if env.spec else None) or 1000
+    limit = _episode_limit(job, env.spec)
     episodes = []
     for i in range(job.episodes):
         # An episode is final once its summary is written (after its trajectory), so an
@@ -291,16 +381,14 @@ def run_experiment(
     With `ray_address` ("local" for a Ray started here), the jobs are Ray tasks of
     `threads` CPUs each. The unfinished jobs start in order of their estimated work left,
     the largest first, so that the grid does not end with one long job running alone.
-    `progress(done, running, total, eta_seconds)` is called as jobs start and finish, and
-    every `PROGRESS_EVERY_S` between; the time left is the estimated work left (`JobCost`,
-    read off the jobs' files) at this run's rate so far, NaN until some work is done."""
+    `progress(done, running, total, seconds_left)` is called as jobs start and finish, and
+    every `PROGRESS_EVERY_S` between (`TimeLeft` estimates the time left)."""
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "grid.json", json.dumps(asdict(grid), indent=1).encode())
     jobs = jobs_of(grid)
     cores = default_threads()
     workers = max(1, min(workers or cores, len(jobs)))
     threads = max(1, cores // workers)
-    costs = {job.key: job_cost(job) for job in jobs}
     results: dict[str, dict[str, Any]] = {}
     pending = []
     for job in jobs:
@@ -309,27 +397,24 @@ def run_experiment(
             results[job.key] = json.loads(path.read_text())
         else:
             pending.append(job)
-    pending.sort(key=lambda j: costs[j.key].total - costs[j.key].done(out / j.key), reverse=True)
+    time_left = TimeLeft(jobs, out)
+    left_at_start = time_left.work()[1]
+    pending.sort(key=lambda j: left_at_start[j.key], reverse=True)
 
-    def work_done() -> int:
-        return sum(costs[job.key].done(out / job.key) for job in jobs)
-
-    total_work, done_at_start = sum(c.total for c in costs.values()), work_done()
-    started = time.perf_counter()
-
-    def report(running: int) -> None:
+    def report(running: int, slots: int) -> None:
         if progress is None:
             return
-        done = work_done()
-        rate = (done - done_at_start) / (time.perf_counter() - started)  # steps/s, this run
-        eta = (total_work - done) / rate if rate > 0 else math.nan
-        progress(len(results), running, len(jobs), eta)
+        try:
+            seconds = time_left.seconds(slots)
+        except Exception:  # a file read mid-write must not stop a long grid
+            seconds = math.nan
+        progress(len(results), running, len(jobs), seconds)
 
-    report(0)
+    report(0, workers)
     if ray_address is not None:
         for job, result in _run_on_ray(pending, out, threads, ray_address, report):
             results[job.key] = result
-        report(0)
+        report(0, workers)
         return [results[job.key] for job in jobs]
     # spawn, not fork: the parent may hold MuJoCo or JAX threads
     context = multiprocessing.get_context("spawn")
@@ -343,7 +428,7 @@ def run_experiment(
         remaining = set(futures)
         try:
             while remaining:
-                report(min(workers, len(remaining)))
+                report(min(workers, len(remaining)), workers)
                 done, remaining = wait(
                     remaining, timeout=PROGRESS_EVERY_S, return_when=FIRST_COMPLETED
                 )
@@ -358,12 +443,12 @@ def run_experiment(
             raise
         finally:
             stop_file.unlink(missing_ok=True)
-    report(0)
+    report(0, workers)
     return [results[job.key] for job in jobs]
 
 
 def _run_on_ray(
-    jobs: list[Job], out: Path, threads: int, address: str, report: Callable[[int], None]
+    jobs: list[Job], out: Path, threads: int, address: str, report: Callable[[int, int], None]
 ):
     """Yield (job, result) as Ray tasks finish; each task's files are written under `out`.
     A Ray task's files come back only when it finishes, so the work left counts whole jobs."""
@@ -383,9 +468,12 @@ def _run_on_ray(
             files = _read_tree(folder) if folder.exists() else {}
             refs[task.remote(job, files, threads)] = job
         remaining = list(refs)
-        slots = max(1, int(ray.cluster_resources().get("CPU", threads)) // threads)
+        try:
+            slots = max(1, int(ray.cluster_resources().get("CPU", threads)) // threads)
+        except Exception:  # only the progress display needs it
+            slots = 1
         while remaining:
-            report(min(len(remaining), slots))
+            report(min(len(remaining), slots), slots)
             done, remaining = ray.wait(remaining, num_returns=1, timeout=PROGRESS_EVERY_S)
             if not done:
                 continue

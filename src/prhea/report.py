@@ -139,6 +139,23 @@ def tables(results: list[dict]) -> str:
     return "\n\n".join([note, *sections]) + "\n"
 
 
+def job_time(experiment: Path, results: list[dict]) -> tuple[float, float]:
+    """Seconds the finished jobs spent training (each run's last progress row, summed over
+    resumes) and playing their evaluation episodes, summed over the jobs."""
+    training = 0.0
+    for r in results:
+        path = experiment / r["task"] / r["algo"] / f"seed{r['seed']}" / "train" / "progress.csv"
+        if path.exists():
+            rows = list(csv.DictReader(path.open()))
+            training += float(rows[-1]["wall_s"]) if rows else 0.0
+    playing = sum(e.get("wall_s", 0.0) for r in results for e in r["episodes"])
+    return training, playing
+
+
+def _hours(seconds: float) -> str:
+    return f"{seconds / 3600:.1f} h"
+
+
 def curves(experiment: Path, out: Path) -> bool:
     """Figure 2: training score against simulator steps, mean and std over seeds, per task."""
     import matplotlib
@@ -163,7 +180,7 @@ def curves(experiment: Path, out: Path) -> bool:
     )
     for ax in axes.flat[len(runs) :]:
         ax.set_visible(False)
-    for ax, (task, series) in zip(axes.flat, sorted(runs.items()), strict=False):
+    for ax, (task, series) in zip(axes.flat[: len(runs)], sorted(runs.items()), strict=True):
         end = min(x[-1] for x, _ in series)
         grid = np.linspace(0, end, 100)
         curves_ = np.array([np.interp(grid, x, y) for x, y in series])
@@ -269,7 +286,13 @@ def write_report(
     out = experiment if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = [out / "tables.md"]
-    atomic_write_bytes(written[0], ("# Results\n\n" + tables(results)).encode())
+    training, playing = job_time(experiment, results)
+    cost = (
+        f"Job time, summed over the {len(results)} finished jobs (a grid runs several at "
+        f"once): training {_hours(training)}, evaluation episodes {_hours(playing)}, in all "
+        f"{_hours(training + playing)}.\n"
+    )
+    atomic_write_bytes(written[0], ("# Results\n\n" + tables(results) + "\n" + cost).encode())
     if curves(experiment, out / "curves.png"):
         written.append(out / "curves.png")
     task = trace_task if any(r["task"] == trace_task for r in results) else results[0]["task"]

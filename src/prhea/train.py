@@ -167,9 +167,14 @@ class Trainer:
             np.random.default_rng(s) for s in seeds
         )
         params = init_params(jax.random.key(config.seed), self.obs_dim, self.action_dim)
-        self.learner = make_learner(
-            params, config.learn_config(), learner, threads=min(2, self.model.threads)
-        )
+        try:
+            self.learner = make_learner(
+                params, config.learn_config(), learner, threads=min(2, self.model.threads)
+            )
+        except BaseException:
+            self.model.close()
+            self.env.close()
+            raise
         self.buffer = ReplayBuffer(config.buffer_size, self.obs_dim, self.action_dim)
         self.counters = Counters()
         self.prior = LearnedPrior(
