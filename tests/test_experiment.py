@@ -1,7 +1,10 @@
 """`prhea experiment` and `prhea report` on a tiny grid."""
 
+import contextlib
 import json
 import math
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -223,3 +226,47 @@ def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
     assert row.endswith("| not in this grid | 2795 +- 727 |")
     assert "not run by prhea | 2316 +- 796" in row  # PPO2, the paper's only
     assert "| 1000.0 +- 0.0 (1 seed, 1 episode) | - |" in ours
+
+
+def test_sigterm_stops_the_grid_and_its_running_training(tmp_path):
+    """A batch system's SIGTERM to `prhea experiment` stops it like Ctrl-C: the running
+    training checkpoints (for a rerun to resume) and no worker goes on."""
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        'name = "sigterm"\ntasks = ["Hopper-v5"]\nseeds = [0]\nepisodes = 1\nmax_steps = 5\n'
+        '[[algos]]\nname = "p"\nalgo = "prhea"\nhorizon = 5\ngenerations = 2\n'
+        'budget = { "Hopper-v5" = 5000000 }\n'
+    )
+    out = tmp_path / "exp"
+    command = [sys.executable, "-m", "prhea.cli", "experiment", str(grid), "--out", str(out)]
+    process = subprocess.Popen(
+        [*command, "--no-progress"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own process group, which the test kills at the end
+    )
+    try:
+        _stop_while_training(process, out / "Hopper-v5" / "p" / "seed0" / "train")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)  # whatever a failure left running
+
+
+def _stop_while_training(process, run):
+    deadline = time.monotonic() + 180
+    while (
+        not (run / "progress.csv").exists()
+        or len((run / "progress.csv").read_text().splitlines()) < 2
+    ):  # training has begun: a header and one episode's row
+        assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
+        time.sleep(0.2)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert (run / "checkpoint.npz").exists()
+    assert not (run.parent / "results.json").exists()
+    rows = (run / "progress.csv").read_text()
+    time.sleep(3)
+    assert (run / "progress.csv").read_text() == rows  # no orphaned worker trains on

@@ -283,8 +283,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="run a grid of tasks x algorithms x seeds (train and play)",
         description="Run every job of a grid file (see examples/): p-RHEA jobs train, then "
         "every job plays its evaluation episodes. Finished jobs are skipped on a rerun and "
-        "interrupted trainings resume. Jobs run in a local process pool; the cores are split "
-        "between the concurrent jobs.",
+        "interrupted trainings resume; an interrupted job replays only its unfinished "
+        "evaluation episodes. Jobs run in a local process pool, the largest first; the cores "
+        "are split between the concurrent jobs. The progress bar shows jobs done and "
+        "running and an estimated time left. Ctrl-C or SIGTERM stops the grid: running "
+        "trainings checkpoint, and a rerun goes on from there.",
     )
     experiment.add_argument("grid", type=Path, help="grid file (TOML), e.g. examples/small.toml")
     experiment.add_argument(
@@ -315,10 +318,12 @@ def build_parser() -> argparse.ArgumentParser:
         "report",
         help="write tables, figures and videos for an experiment directory",
         description="Write into the experiment directory (or --out DIR): tables.md (Tables "
-        "I/II: mean +- std over all evaluation episodes of all seeds, the paper's number "
-        "beside each cell), curves.png (Figure 2: training curves), reward_trace.png "
-        "(Figure 3: rewards over one episode) and videos/ (one MP4 per task and algorithm, "
-        "replayed from the saved actions and rendered offscreen; MUJOCO_GL defaults to egl).",
+        "I and II in the paper's layout, ours beside the paper's number where the grid's "
+        "settings match, then every algorithm of the grid: mean +- std over all evaluation "
+        "episodes of all seeds, and the jobs' time), curves.png (Figure 2: training "
+        "curves), reward_trace.png (Figure 3: rewards over one episode) and videos/ (one "
+        "MP4 per task and algorithm, replayed from the saved actions and rendered "
+        "offscreen; MUJOCO_GL defaults to egl).",
     )
     report.add_argument("experiment", type=Path, help="an experiment directory")
     report.add_argument(

@@ -9,13 +9,16 @@ the machine's cores are split between the concurrent jobs.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
 import multiprocessing
+import signal
+import threading
 import time
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -420,7 +423,10 @@ def run_experiment(
     context = multiprocessing.get_context("spawn")
     stop_file = out / STOP_FILE
     stop_file.unlink(missing_ok=True)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+    with (
+        ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool,
+        _sigterm_interrupts(),
+    ):
         futures = {
             pool.submit(_run_job_in_worker, job, str(out / job.key), str(out), threads): job
             for job in pending
@@ -435,16 +441,39 @@ def run_experiment(
                 for future in done:
                     job = futures[future]
                     results[job.key] = future.result()
-        except BaseException:
-            # Ctrl-C reaches the workers too: running trainings checkpoint and stop. Jobs
-            # not yet started must not start, which the stop file tells the workers.
+        except BaseException as exc:
+            # Jobs not yet started must not start, which the stop file tells the workers.
+            # On an interrupt the running ones get SIGTERM (Ctrl-C in a terminal reaches
+            # them already, a SIGTERM to this process does not): trainings checkpoint and
+            # stop, and an evaluation loses only its unfinished episode. After a job's
+            # error, the others finish.
             stop_file.touch()
+            if isinstance(exc, KeyboardInterrupt):
+                for worker in multiprocessing.active_children():
+                    worker.terminate()
             pool.shutdown(wait=True, cancel_futures=True)
             raise
         finally:
             stop_file.unlink(missing_ok=True)
     report(0, workers)
     return [results[job.key] for job in jobs]
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts() -> Iterator[None]:
+    """While active, SIGTERM (a batch system's stop, `kill`) interrupts like Ctrl-C."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _run_on_ray(
