@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from prhea.config import default_budget
 from prhea.files import atomic_write_bytes
 from prhea.optim.cmaes import paper_population_size
 from prhea.sim.mujoco import default_threads
@@ -172,8 +173,6 @@ def _task_facts(task: str) -> tuple[int, Any, float]:
 def job_cost(job: Job, folder: Path | None = None) -> JobCost:
     """The simulator steps `job` will spend at most: its training budget (the one saved in
     `folder`'s training run once there is one, which a resumed run keeps) and its episodes."""
-    from prhea.config import default_budget
-
     action_dim, spec, _ = _task_facts(job.task)
     population = paper_population_size(job.algo.horizon * action_dim)
     episode_bound = _episode_limit(job, spec) * job.algo.generations * population
