@@ -47,7 +47,8 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     moved = run_cli("report", str(out), "--out", str(elsewhere), "--no-videos")
     assert moved.returncode == 0, moved.stderr
     assert (elsewhere / "tables.md").read_text() == table
-    assert (elsewhere / "curves.png").exists() and (elsewhere / "reward_trace.png").exists()
+    for figure in ("scores.png", "curves.png", "reward_trace.png"):
+        assert (elsewhere / figure).stat().st_size > 0
     assert (out / "curves.png").stat().st_size > 0
     assert (out / "reward_trace.png").stat().st_size > 0  # the grid has no Swimmer: Hopper
     if "offscreen rendering failed" not in report.stderr:

@@ -196,6 +196,54 @@ def curves(experiment: Path, out: Path) -> bool:
     return True
 
 
+def _paper_score(text: str) -> tuple[float, float]:
+    mean, std = text.split(" +- ")
+    return float(mean), float(std)
+
+
+def scores(results: list[dict], out: Path) -> None:
+    """The tables as a figure: per task, each algorithm's mean +- std over its evaluation
+    episodes, and the paper's number where the settings match its column."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(r["task"] for r in results))
+    algos = list(dict.fromkeys(r["algo"] for r in results))
+    ncols = 2 if len(tasks) == 4 else min(len(tasks), 3)
+    nrows = math.ceil(len(tasks) / ncols)
+    fig, axes = plt.subplots(
+        nrows, ncols, figsize=(4.5 * ncols, 3.6 * nrows), squeeze=False, layout="constrained"
+    )
+    for ax in axes.flat[len(tasks) :]:
+        ax.set_visible(False)
+    for ax, task in zip(axes.flat[: len(tasks)], tasks, strict=True):
+        for i, algo in enumerate(algos):
+            runs = [r for r in results if r["task"] == task and r["algo"] == algo]
+            if not runs:
+                continue
+            returns = np.array([e["return"] for r in runs for e in r["episodes"]])
+            ax.bar(i - 0.1, returns.mean(), 0.5, yerr=returns.std(), color=f"C{i}", capsize=4)
+            column = paper_column(runs[0])
+            if column and task in PAPER[column]:
+                mean, std = _paper_score(PAPER[column][task])
+                ax.errorbar(i + 0.3, mean, yerr=std, fmt="kD", ms=5, capsize=3)
+        ax.set_xticks(range(len(algos)), algos)
+        ax.set_xlim(-0.6, len(algos) - 0.4)
+        ax.set_title(f"{task}: evaluation return")
+        ax.set_ylabel("episode return (env reward)")
+        ax.grid(alpha=0.3, axis="y")
+    handles = [
+        matplotlib.patches.Patch(color="0.6", label="ours: mean +- std over all episodes"),
+        matplotlib.lines.Line2D(
+            [], [], color="k", marker="D", ls="none", label="paper (-v2), same settings"
+        ),
+    ]
+    fig.legend(handles=handles, loc="outside lower center", ncols=2)
+    save_png(fig, out)
+
+
 def _first_episode(experiment: Path, result: dict) -> Path:
     return (
         experiment
@@ -222,7 +270,9 @@ def reward_trace(experiment: Path, results: list[dict], task: str, out: Path) ->
             firsts[r["algo"]] = path
     if not firsts:
         return False
-    fig, axes = plt.subplots(len(firsts), 1, figsize=(8, 3 * len(firsts)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(firsts), 1, figsize=(8, 3 * len(firsts)), squeeze=False, sharex=True, sharey=True
+    )  # one scale, so that the algorithms compare at a glance
     for ax, (algo, path) in zip(axes[:, 0], firsts.items(), strict=True):
         with np.load(path, allow_pickle=False) as f:
             rewards = f["rewards"]
@@ -293,6 +343,8 @@ def write_report(
         f"{_hours(training + playing)}.\n"
     )
     atomic_write_bytes(written[0], ("# Results\n\n" + tables(results) + "\n" + cost).encode())
+    scores(results, out / "scores.png")
+    written.append(out / "scores.png")
     if curves(experiment, out / "curves.png"):
         written.append(out / "curves.png")
     task = trace_task if any(r["task"] == trace_task for r in results) else results[0]["task"]
