@@ -321,10 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
         "I and II in the paper's layout, ours beside the paper's number where the grid's "
         "settings match, then every algorithm of the grid: mean +- std over all evaluation "
         "episodes of all seeds, and the jobs' time), scores.png (the same as bars), "
-        "curves.png (Figure 2: training "
-        "curves), reward_trace.png (Figure 3: rewards over one episode) and videos/ (one "
-        "MP4 per task and algorithm, replayed from the saved actions and rendered "
-        "offscreen; MUJOCO_GL defaults to egl).",
+        "curves.png (Figure 2: training curves), reward_trace.png (Figure 3: rewards over "
+        "one episode) and videos/ (one MP4 per task and algorithm, replayed from the saved "
+        "actions and rendered offscreen; MUJOCO_GL defaults to egl).",
     )
     report.add_argument("experiment", type=Path, help="an experiment directory")
     report.add_argument(
