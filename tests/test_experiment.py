@@ -38,6 +38,10 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     assert again.returncode == 0, again.stderr
     assert time.perf_counter() - started < 30  # nothing reruns
     assert [p.stat().st_mtime for p in finished] == stamps
+    status = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out), "--status")
+    assert status.returncode == 0, status.stderr
+    assert status.stdout.splitlines()[-1] == "4 of 4 jobs finished"
+    assert "Hopper-v5/prhea-h20/seed1  finished, training 0.03M/0.03M steps" in status.stdout
     report = run_cli("report", str(out))
     assert report.returncode == 0, report.stderr
     table = (out / "tables.md").read_text()
@@ -136,17 +140,18 @@ def test_job_cost_bounds_the_simulator_steps_of_a_job(tmp_path):
     assert job_cost(Job("Hopper-v5", algo, 0, 3, 10), tmp_path).training == 40_000
 
 
-def test_trained_steps_ignore_a_row_being_written(tmp_path):
-    from prhea.experiment import _trained_steps
+def test_training_progress_ignores_a_row_being_written(tmp_path):
+    from prhea.experiment import _training_progress
 
     path = tmp_path / "progress.csv"
-    assert _trained_steps(tmp_path) == 0  # no run yet
-    path.write_text("sim_steps,executed_steps\n")
-    assert _trained_steps(tmp_path) == 0
-    path.write_text("sim_steps,executed_steps\n9000,40\n21")
-    assert _trained_steps(tmp_path) == 9000
-    path.write_text("sim_steps,executed_steps\n" + "".join(f"{i},1\n" for i in range(0, 10**6, 7)))
-    assert _trained_steps(tmp_path) == 999_999  # the last whole row, read from the tail
+    assert _training_progress(tmp_path) == (0, 0.0)  # no run yet
+    path.write_text("sim_steps,executed_steps,wall_s\n")
+    assert _training_progress(tmp_path) == (0, 0.0)
+    path.write_text("sim_steps,executed_steps,wall_s\n9000,40,3.5\n21")
+    assert _training_progress(tmp_path) == (9000, 3.5)
+    rows = "".join(f"{i},1,{i / 1000}\n" for i in range(0, 10**6, 7))
+    path.write_text("sim_steps,executed_steps,wall_s\n" + rows)
+    assert _training_progress(tmp_path) == (999_999, 999.999)  # the last whole row, from the tail
 
 
 def test_time_left_from_the_jobs_files(tmp_path):
@@ -194,9 +199,9 @@ def test_time_left_from_the_jobs_files(tmp_path):
      (5400, "1 h 30 min"), (11_100, "3 h 05 min")],
 )  # fmt: skip
 def test_time_left_reads_like_a_duration(seconds, text):
-    from prhea.cli import _duration
+    from prhea.experiment import duration_text
 
-    assert _duration(seconds) == text
+    assert duration_text(seconds) == text
 
 
 def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
@@ -271,3 +276,28 @@ def _stop_while_training(process, run):
     rows = (run / "progress.csv").read_text()
     time.sleep(3)
     assert (run / "progress.csv").read_text() == rows  # no orphaned worker trains on
+
+
+def test_status_says_where_each_job_stands(tmp_path):
+    from prhea.experiment import Algo, Grid, grid_status
+
+    algo = Algo("r", "rhea", horizon=5, generations=2)
+    grid = Grid("g", ("Hopper-v5",), (algo,), (0, 1), episodes=3, max_steps=10)
+    assert grid_status(grid, tmp_path, workers=2) == [
+        "Hopper-v5/r/seed0  not started, episodes 0/3",
+        "Hopper-v5/r/seed1  not started, episodes 0/3",
+        "0 of 2 jobs finished",  # nothing recorded yet gives no speed
+    ]
+    (tmp_path / "Hopper-v5" / "r" / "seed0" / "episodes").mkdir(parents=True)
+    summary = {"sim_steps": 1200, "wall_s": 60.0}  # a full-length episode took a minute
+    (tmp_path / "Hopper-v5" / "r" / "seed0" / "episodes" / "episode0.json").write_text(
+        json.dumps(summary)
+    )
+    lines = grid_status(grid, tmp_path, workers=2)
+    assert lines[0] == "Hopper-v5/r/seed0  started, episodes 1/3, left about 2 min"
+    assert lines[1] == "Hopper-v5/r/seed1  not started, episodes 0/3, left about 3 min"
+    # 5 min of work; on 2 workers no less than seed 1's 3 min
+    assert lines[2] == (
+        "0 of 2 jobs finished; work left about 5 min on one worker at the speed recorded so "
+        "far, about 3 min with 2 workers"
+    )

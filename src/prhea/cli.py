@@ -291,6 +291,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     experiment.add_argument("grid", type=Path, help="grid file (TOML), e.g. examples/small.toml")
     experiment.add_argument(
+        "--status",
+        action="store_true",
+        help="run nothing: print where each job of the grid stands (training steps, "
+        "evaluation episodes) and the work left at the speed its files record",
+    )
+    experiment.add_argument(
         "--out",
         type=Path,
         default=None,
@@ -385,18 +391,6 @@ def _progress(total: int | None, desc: str, disable: bool, **options):
 
     options.setdefault("unit", "step")
     return tqdm(total=total, desc=desc, file=sys.stderr, disable=disable, leave=False, **options)
-
-
-def _duration(seconds: float) -> str:
-    """A time left as a person reads it: 40 s, 25 min, 3 h 05 min."""
-    if math.isnan(seconds):
-        return "?"
-    if seconds < 90:
-        return f"{seconds:.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.0f} min"
-    hours, minutes = divmod(round(seconds / 60), 60)
-    return f"{hours} h {minutes:02d} min"
 
 
 def cmd_play(args: argparse.Namespace) -> int:
@@ -547,12 +541,17 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from prhea.experiment import load_grid, run_experiment
+    from prhea.experiment import duration_text, load_grid, run_experiment
 
     grid = load_grid(args.grid)
     for task in grid.tasks:
         make_env(task).close()  # unknown ids fail here, before any job starts
     out = args.out or Path("experiments") / grid.name
+    if args.status:
+        from prhea.experiment import grid_status
+
+        print("\n".join(grid_status(grid, out, args.workers)))
+        return 0
     bar = _progress(
         len(grid.tasks) * len(grid.algos) * len(grid.seeds),
         f"experiment {grid.name}",
@@ -561,7 +560,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     )
 
     def progress(done: int, running: int, total: int, eta: float) -> None:
-        bar.set_postfix({"running": running, "left": _duration(eta)}, refresh=False)
+        bar.set_postfix({"running": running, "left": duration_text(eta)}, refresh=False)
         bar.n = done
         bar.refresh()
 

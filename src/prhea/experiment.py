@@ -135,11 +135,13 @@ class JobCost:
 
 @dataclass(frozen=True)
 class JobFiles:
-    """What a job's files show done: training steps and each finished episode's steps."""
+    """What a job's files show done: training steps, each finished evaluation episode's
+    steps, and the wall seconds the job spent on them."""
 
     finished: bool
     trained: int
     played: tuple[int, ...]
+    wall_s: float
 
 
 def _episode_limit(job: Job, spec: Any) -> int:
@@ -188,44 +190,55 @@ def job_cost(job: Job, folder: Path | None = None) -> JobCost:
 
 def read_job_files(folder: Path) -> JobFiles:
     """A job folder's progress; a folder that does not exist yet shows nothing done."""
+    trained, training_s = _training_progress(folder / "train")
     results = folder / "results.json"
     if results.exists():
-        played = tuple(e["sim_steps"] for e in json.loads(results.read_text())["episodes"])
-        return JobFiles(True, _trained_steps(folder / "train"), played)
-    played = []
-    for path in sorted((folder / "episodes").glob("episode*.json")):
-        played.append(int(json.loads(path.read_text())["sim_steps"]))
-    return JobFiles(False, _trained_steps(folder / "train"), tuple(played))
+        episodes = json.loads(results.read_text())["episodes"]
+    else:
+        paths = sorted((folder / "episodes").glob("episode*.json"))
+        episodes = [json.loads(path.read_text()) for path in paths]
+    return JobFiles(
+        results.exists(),
+        trained,
+        tuple(int(e["sim_steps"]) for e in episodes),
+        training_s + sum(float(e.get("wall_s", 0.0)) for e in episodes),
+    )
 
 
-def _trained_steps(run_dir: Path) -> int:
-    """The simulator steps of a training run's last whole progress row (0 before its first)."""
+def _training_progress(run_dir: Path) -> tuple[int, float]:
+    """(simulator steps, wall seconds) of a training run's last whole progress row; zeros
+    before its first."""
     try:
         with open(run_dir / "progress.csv", "rb") as f:
+            header = f.readline().decode(errors="replace").strip().split(",")
             f.seek(0, 2)
             f.seek(max(0, f.tell() - 4096))
             tail = f.read().decode(errors="replace")
     except OSError:
-        return 0
-    rows = tail.split("\n")[:-1]  # what follows the last newline is a row being written
-    for row in reversed(rows):
+        return 0, 0.0
+    if "sim_steps" not in header or "wall_s" not in header:
+        return 0, 0.0
+    steps_at, wall_at = header.index("sim_steps"), header.index("wall_s")
+    for row in reversed(tail.split("\n")[:-1]):  # after the last newline: a row being written
+        fields = row.split(",")
         try:
-            return int(row.split(",")[0])
-        except ValueError:  # the header, or a piece cut by the 4 KiB window
+            return int(fields[steps_at]), float(fields[wall_at])
+        except (ValueError, IndexError):  # the header, or a piece cut by the 4 KiB window
             continue
-    return 0
+    return 0, 0.0
 
 
 class TimeLeft:
-    """A running grid's time left, from its jobs' files.
+    """A grid's time left, from its jobs' files.
 
     Work is counted in seconds of raw MuJoCo on one core: simulator steps times the task's
     measured cost per step, so that a Humanoid step weighs more than a Swimmer step. An
     evaluation episode not yet played is expected to cost what the finished episodes of the
     same task and algorithm cost on average (Hopper's RHEA episodes end early), else its
-    full-length bound. The rate is this run's work done per second; the time left is the
-    work left at that rate, but no less than the largest job's work left on one of the
-    `slots` parallel workers that made the rate, which is how a grid ends."""
+    full-length bound. The rate is this run's work done per second or, before this run has
+    done any, the work the jobs' files record per second of their wall time, once per
+    worker. The time left is the work left at that rate, but no less than the largest job's
+    work left on one of the `slots` workers, which is how a grid ends."""
 
     def __init__(self, jobs: list[Job], out: Path, clock=time.perf_counter) -> None:
         self.jobs, self.out, self.clock = jobs, out, clock
@@ -245,33 +258,96 @@ class TimeLeft:
 
     def work(self) -> tuple[float, dict[str, float]]:
         """(work done, each job's work left), in seconds of raw MuJoCo on one core."""
+        done, left = 0.0, {}
+        for job, files, per_episode in self.jobs_files():
+            cost, weight = self.costs[job.key], self.step_seconds[job.task]
+            trained = min(files.trained, cost.training)
+            done += weight * (trained + sum(files.played))
+            episodes_left = max(0, cost.episodes - len(files.played))
+            left[job.key] = (
+                0.0
+                if files.finished
+                else weight * (cost.training - trained + episodes_left * per_episode)
+            )
+        return done, left
+
+    def jobs_files(self) -> list[tuple[Job, JobFiles, float]]:
+        """Each job, its files, and the steps its unplayed episodes are expected to cost."""
         files = {job.key: self.files(job) for job in self.jobs}
         played: dict[tuple[str, str], list[int]] = {}
         for job in self.jobs:
             played.setdefault((job.task, job.algo.name), []).extend(files[job.key].played)
-        done, left = 0.0, {}
+        rows = []
         for job in self.jobs:
-            cost, f, weight = self.costs[job.key], files[job.key], self.step_seconds[job.task]
-            trained = min(f.trained, cost.training)
-            done += weight * (trained + sum(f.played))
-            if f.finished:
-                left[job.key] = 0.0
-                continue
             seen = played[(job.task, job.algo.name)]
-            per_episode = float(np.mean(seen)) if seen else cost.episode_bound
-            episodes_left = max(0, cost.episodes - len(f.played))
-            left[job.key] = weight * (cost.training - trained + episodes_left * per_episode)
-        return done, left
+            per_episode = float(np.mean(seen)) if seen else self.costs[job.key].episode_bound
+            rows.append((job, files[job.key], per_episode))
+        return rows
+
+    def recorded_speed(self) -> float | None:
+        """Work per wall second of one job, over all the work the files record."""
+        work = wall = 0.0
+        for job, files, _ in self.jobs_files():
+            trained = min(files.trained, self.costs[job.key].training)
+            work += self.step_seconds[job.task] * (trained + sum(files.played))
+            wall += files.wall_s
+        return work / wall if wall > 0 else None
 
     def seconds(self, slots: int) -> float:
-        """The estimated time left; NaN until some work has been done in this run."""
+        """The estimated time left; NaN while nothing gives a rate."""
         done, left = self.work()
         if not any(left.values()):
             return 0.0
         rate = (done - self.done_at_start) / max(self.clock() - self.started, 1e-9)
         if rate <= 0:
-            return math.nan
+            speed = self.recorded_speed()
+            if speed is None:
+                return math.nan
+            rate = speed * slots
         return max(sum(left.values()) / rate, max(left.values()) * slots / rate)
+
+
+def duration_text(seconds: float) -> str:
+    """A time as a person reads it: 40 s, 25 min, 3 h 05 min; "?" for NaN."""
+    if math.isnan(seconds):
+        return "?"
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    hours, minutes = divmod(round(seconds / 60), 60)
+    return f"{hours} h {minutes:02d} min"
+
+
+def grid_status(grid: Grid, out: Path, workers: int | None = None) -> list[str]:
+    """Where a grid stands, as lines for a person: each job's training steps and episodes,
+    and the work left at the speed the finished work recorded."""
+    jobs = jobs_of(grid)
+    workers = max(1, min(workers or default_threads(), len(jobs)))
+    time_left = TimeLeft(jobs, out)
+    _, left = time_left.work()
+    speed = time_left.recorded_speed()
+    width = max(len(job.key) for job in jobs)
+    lines, finished = [], 0
+    for job, files, _ in time_left.jobs_files():
+        finished += files.finished
+        cost = time_left.costs[job.key]
+        parts = ["finished" if files.finished else "started" if files.wall_s else "not started"]
+        if cost.training:  # a finished job trained its budget; its last row may be short of it
+            trained = cost.training if files.finished else min(files.trained, cost.training)
+            parts.append(f"training {trained / 1e6:.2f}M/{cost.training / 1e6:g}M steps")
+        parts.append(f"episodes {len(files.played)}/{cost.episodes}")
+        if not files.finished and speed:
+            parts.append(f"left about {duration_text(left[job.key] / speed)}")
+        lines.append(f"{job.key:<{width}}  " + ", ".join(parts))
+    summary = f"{finished} of {len(jobs)} jobs finished"
+    if speed and finished < len(jobs):
+        alone, together = sum(left.values()) / speed, time_left.seconds(workers)
+        summary += (
+            f"; work left about {duration_text(alone)} on one worker at the speed recorded "
+            f"so far, about {duration_text(together)} with {workers} workers"
+        )
+    return [*lines, summary]
 
 
 def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
