@@ -46,7 +46,9 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     assert report.returncode == 0, report.stderr
     table = (out / "tables.md").read_text()
     assert "| Hopper-v5 |" in table and "rhea-h20" in table and "prhea-h20" in table
-    assert "285 +- 14" in table  # the paper's RHEA H=20 number beside ours
+    assert "285 +- 14" in table  # the paper's RHEA H=20 number, in Table I
+    assert "p-RHEA trained for Hopper-v5 0.03M simulator steps" in table
+    assert "Job time, summed over the 4 finished jobs" in table
     elsewhere = tmp_path / "docs" / "results"
     moved = run_cli("report", str(out), "--out", str(elsewhere), "--no-videos")
     assert moved.returncode == 0, moved.stderr

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from prhea.config import default_budget
 from prhea.files import atomic_write_bytes, save_png
 
 # The paper's numbers (its -v2 tasks, Tables I and II), for reference beside ours. PPO2 is
@@ -150,6 +151,18 @@ def job_time(experiment: Path, results: list[dict]) -> tuple[float, float]:
             training += float(rows[-1]["wall_s"]) if rows else 0.0
     playing = sum(e.get("wall_s", 0.0) for r in results for e in r["episodes"])
     return training, playing
+
+
+def training_budgets(experiment: Path, results: list[dict]) -> dict[str, list[int]]:
+    """The training budgets (simulator steps) of the finished jobs' runs, per task."""
+    budgets: dict[str, set[int]] = {}
+    for r in results:
+        path = experiment / r["task"] / r["algo"] / f"seed{r['seed']}" / "train" / "config.json"
+        if path.exists():
+            config = json.loads(path.read_text())["config"]
+            budget = config["budget"] or default_budget(r["task"])
+            budgets.setdefault(r["task"], set()).add(int(budget))
+    return {task: sorted(b) for task, b in budgets.items()}
 
 
 def _hours(seconds: float) -> str:
@@ -342,6 +355,15 @@ def write_report(
         f"once): training {_hours(training)}, evaluation episodes {_hours(playing)}, in all "
         f"{_hours(training + playing)}.\n"
     )
+    budgets = ", ".join(
+        f"{task} {'/'.join(f'{b / 1e6:g}M' for b in steps)}"
+        for task, steps in training_budgets(experiment, results).items()
+    )
+    if budgets:
+        cost = (
+            f"p-RHEA trained for {budgets} simulator steps (the paper: 10M, and 50M for Ant, "
+            f"HalfCheetah, Humanoid and Swimmer).\n\n" + cost
+        )
     atomic_write_bytes(written[0], ("# Results\n\n" + tables(results) + "\n" + cost).encode())
     scores(results, out / "scores.png")
     written.append(out / "scores.png")
