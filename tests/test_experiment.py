@@ -238,35 +238,38 @@ def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
 
 def test_sigterm_stops_the_grid_and_its_running_training(tmp_path):
     """A batch system's SIGTERM to `prhea experiment` stops it like Ctrl-C: the running
-    training checkpoints (for a rerun to resume) and no worker goes on."""
+    training checkpoints (for a rerun to resume) and no worker goes on, also when another
+    worker is idle, its job done."""
     grid = tmp_path / "grid.toml"
     grid.write_text(
         'name = "sigterm"\ntasks = ["Hopper-v5"]\nseeds = [0]\nepisodes = 1\nmax_steps = 5\n'
+        '[[algos]]\nname = "r"\nalgo = "rhea"\nhorizon = 5\ngenerations = 2\n'
         '[[algos]]\nname = "p"\nalgo = "prhea"\nhorizon = 5\ngenerations = 2\n'
         'budget = { "Hopper-v5" = 5000000 }\n'
     )
     out = tmp_path / "exp"
     command = [sys.executable, "-m", "prhea.cli", "experiment", str(grid), "--out", str(out)]
     process = subprocess.Popen(
-        [*command, "--no-progress"],
+        [*command, "--workers", "2", "--no-progress"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
-        start_new_session=True,  # its own process group, which the test kills at the end
+        start_new_session=True,  # its own process group, which the test checks and kills
     )
     try:
-        _stop_while_training(process, out / "Hopper-v5" / "p" / "seed0" / "train")
+        _stop_while_training(process, out / "Hopper-v5")
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(process.pid, signal.SIGKILL)  # whatever a failure left running
 
 
-def _stop_while_training(process, run):
+def _stop_while_training(process, task_dir):
+    run, quick = task_dir / "p" / "seed0" / "train", task_dir / "r" / "seed0" / "results.json"
     deadline = time.monotonic() + 180
-    while (
+    while not quick.exists() or (
         not (run / "progress.csv").exists()
         or len((run / "progress.csv").read_text().splitlines()) < 2
-    ):  # training has begun: a header and one episode's row
+    ):  # the RHEA job is done (its worker idle), the training has begun
         assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
         time.sleep(0.2)
     process.send_signal(signal.SIGTERM)
@@ -275,9 +278,11 @@ def _stop_while_training(process, run):
     assert "interrupted" in err and "Traceback" not in err
     assert (run / "checkpoint.npz").exists()
     assert not (run.parent / "results.json").exists()
-    rows = (run / "progress.csv").read_text()
-    time.sleep(3)
-    assert (run / "progress.csv").read_text() == rows  # no orphaned worker trains on
+    deadline = time.monotonic() + 10
+    with pytest.raises(ProcessLookupError):  # no worker of the grid goes on
+        while time.monotonic() < deadline:
+            os.killpg(process.pid, 0)
+            time.sleep(0.1)
 
 
 def test_status_says_where_each_job_stands(tmp_path):

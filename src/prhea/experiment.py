@@ -14,6 +14,7 @@ import functools
 import json
 import math
 import multiprocessing
+import os
 import signal
 import threading
 import time
@@ -418,11 +419,28 @@ PROGRESS_EVERY_S = 10.0  # how often a running grid's progress is refreshed
 STOP_FILE = ".stop"  # written into the experiment directory when the grid is interrupted
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _ignore_stop_signals() -> None:
+    """A pool worker's initializer: between jobs it ignores SIGINT and SIGTERM. A worker
+    killed while it waits for a job would die holding the pool's queue lock, and the
+    others, and the grid's shutdown, would wait for it forever."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
+
+
 def _run_job_in_worker(job: Job, out: str, experiment: str, threads: int) -> dict[str, Any]:
     # a job the pool had queued before an interrupt must not start
     if (Path(experiment) / STOP_FILE).exists():
         raise JobInterruptedError(f"{job.key}: not started, the grid was interrupted")
-    return run_job(job, Path(out), threads)
+    # During the job a stop signal interrupts it (a training's own handler checkpoints first)
+    previous = {s: signal.signal(s, signal.default_int_handler) for s in STOP_SIGNALS}
+    try:
+        return run_job(job, Path(out), threads)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def _read_tree(folder: Path) -> dict[str, bytes]:
@@ -498,40 +516,53 @@ def run_experiment(
     context = multiprocessing.get_context("spawn")
     stop_file = out / STOP_FILE
     stop_file.unlink(missing_ok=True)
-    with (
-        ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool,
-        _sigterm_interrupts(),
-    ):
-        futures = {
-            pool.submit(_run_job_in_worker, job, str(out / job.key), str(out), threads): job
-            for job in pending
-        }
-        remaining = set(futures)
-        try:
-            while remaining:
-                report(min(workers, len(remaining)), workers)
-                done, remaining = wait(
-                    remaining, timeout=PROGRESS_EVERY_S, return_when=FIRST_COMPLETED
-                )
-                for future in done:
-                    job = futures[future]
-                    results[job.key] = future.result()
-        except BaseException as exc:
-            # Jobs not yet started must not start, which the stop file tells the workers.
-            # On an interrupt the running ones get SIGTERM (Ctrl-C in a terminal reaches
-            # them already, a SIGTERM to this process does not): trainings checkpoint and
-            # stop, and an evaluation loses only its unfinished episode. After a job's
-            # error, the others finish.
-            stop_file.touch()
-            if isinstance(exc, KeyboardInterrupt):
-                for worker in multiprocessing.active_children():
-                    worker.terminate()
-            pool.shutdown(wait=True, cancel_futures=True)
-            raise
-        finally:
-            stop_file.unlink(missing_ok=True)
+    try:
+        with (
+            _sigterm_interrupts(),
+            ProcessPoolExecutor(
+                max_workers=workers, mp_context=context, initializer=_ignore_stop_signals
+            ) as pool,
+        ):
+            try:
+                futures = {
+                    pool.submit(_run_job_in_worker, job, str(out / job.key), str(out), threads): job
+                    for job in pending
+                }
+                remaining = set(futures)
+                while remaining:
+                    report(min(workers, len(remaining)), workers)
+                    done, remaining = wait(
+                        remaining, timeout=PROGRESS_EVERY_S, return_when=FIRST_COMPLETED
+                    )
+                    for future in done:
+                        results[futures[future].key] = future.result()
+            except BaseException:
+                _stop_pool(pool, stop_file)
+                raise
+    finally:
+        stop_file.unlink(missing_ok=True)
     report(0, workers)
     return [results[job.key] for job in jobs]
+
+
+def _stop_pool(pool: ProcessPoolExecutor, stop_file: Path) -> None:
+    """Stop a grid's pool after an interrupt or a job's error. Jobs not yet started must not
+    start, which the stop file tells the workers; the running ones get SIGTERM (Ctrl-C in a
+    terminal reaches them already, a SIGTERM to the grid does not): trainings checkpoint
+    and stop, and an evaluation loses only its unfinished episode. That takes seconds, so
+    further signals are ignored meanwhile rather than cut it short."""
+    stop_file.touch()
+    previous = {s: signal.signal(s, signal.SIG_IGN) for s in STOP_SIGNALS}
+    try:
+        # the pool's own worker processes (CPython keeps them in `_processes`); idle ones
+        # ignore the signal
+        for process in list(getattr(pool, "_processes", {}).values()):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(process.pid, signal.SIGTERM)
+        pool.shutdown(wait=True, cancel_futures=True)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 @contextlib.contextmanager
@@ -548,7 +579,7 @@ def _sigterm_interrupts() -> Iterator[None]:
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
 def _run_on_ray(

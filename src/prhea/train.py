@@ -287,8 +287,8 @@ class Trainer:
                 if due:
                     self.save()
                     last_checkpoint = time.perf_counter()
-        self.save()
-        self.draw_curve()
+            self.save()  # under the flag too, so that a second signal cannot cut it short
+            self.draw_curve()
         self.close()
         return c
 
