@@ -47,7 +47,7 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     table = (out / "tables.md").read_text()
     assert "| Hopper-v5 |" in table and "rhea-h20" in table and "prhea-h20" in table
     assert "285 +- 14" in table  # the paper's RHEA H=20 number, in Table I
-    assert "p-RHEA trained for Hopper-v5 0.03M simulator steps" in table
+    assert "p-RHEA trained for Hopper-v5 (prhea-h20) 0.03M simulator steps" in table
     assert "Job time, summed over the 4 finished jobs" in table
     elsewhere = tmp_path / "docs" / "results"
     moved = run_cli("report", str(out), "--out", str(elsewhere), "--no-videos")
@@ -75,6 +75,12 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
             "unknown environment",
         ),
         ("tasks = ['Hopper-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='ppo'", "rhea or prhea"),
+        ("tasks = ['Hopper-v5']\nseeds = [0, 0]\n[[algos]]\nname='a'\nalgo='rhea'", "seed listed"),
+        (
+            "tasks = ['Hopper-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='rhea'\n"
+            "[[algos]]\nname='a'\nalgo='prhea'",
+            "algo name listed twice: a",
+        ),
     ],
 )
 def test_bad_grids_get_one_line(tmp_path, content, needle):
@@ -159,9 +165,10 @@ def test_training_progress_ignores_a_row_being_written(tmp_path):
 def test_time_left_from_the_jobs_files(tmp_path):
     from prhea.experiment import Algo, Job, TimeLeft
 
-    def play(folder, i, sim_steps):
+    def play(folder, i, sim_steps, wall_s):
         (folder / "episodes").mkdir(parents=True, exist_ok=True)
-        (folder / "episodes" / f"episode{i}.json").write_text(json.dumps({"sim_steps": sim_steps}))
+        summary = {"sim_steps": sim_steps, "wall_s": wall_s}
+        (folder / "episodes" / f"episode{i}.json").write_text(json.dumps(summary))
 
     out, now = tmp_path, [0.0]
     algo = Algo("r", "rhea", horizon=5, generations=2)
@@ -170,27 +177,27 @@ def test_time_left_from_the_jobs_files(tmp_path):
     w = time_left.step_seconds["Hopper-v5"]  # seconds per simulator step
     done, left = time_left.work()
     assert done == 0 and left == {j.key: pytest.approx(3 * 1200 * w) for j in jobs}
-    assert math.isnan(time_left.seconds(slots=2))  # no work done in this run yet
-    # seed 0 played one episode that ended early, in 10 s: the other five are expected
-    # to cost as much, the mean of this task and algorithm's episodes
-    play(out / jobs[0].key, 0, 300)
+    assert math.isnan(time_left.seconds(slots=2))  # nothing gives a rate yet
+    # seed 0 played an episode that ended early, in 10 s: the other five are expected to
+    # cost as much, the mean of this task and algorithm's episodes
+    play(out / jobs[0].key, 0, 300, wall_s=10.0)
     now[0] = 10.0
     done, left = time_left.work()
     assert done == pytest.approx(300 * w)
     assert left[jobs[0].key] == pytest.approx(2 * 300 * w)
     assert left[jobs[1].key] == pytest.approx(3 * 300 * w)
-    rate = 300 * w / 10.0
-    # the work left at that rate would take 50 s, but seed 1's alone takes 60 s on one
-    # of the two workers
-    assert 5 * 300 * w / rate == pytest.approx(50.0)
-    assert time_left.seconds(slots=2) == pytest.approx(60.0)
-    # seed 1 finished: the rest is one job, on one of the two workers that made the rate
+    # too soon for the run's own rate: the recorded 300 w per 10 s, on each of 2 workers;
+    # 1500 w of work at 60 w/s is 25 s, but seed 1's 900 w on one worker takes 30 s
+    assert time_left.seconds(slots=2) == pytest.approx(30.0)
+    now[0] = 100.0  # the run's own rate: 300 w in 100 s; seed 1 alone takes 600 s
+    assert time_left.seconds(slots=2) == pytest.approx(600.0)
+    # seed 1 finished: 1200 w in 200 s, and what is left is seed 0's 600 w on one worker
     (out / jobs[1].key).mkdir(parents=True)
     (out / jobs[1].key / "results.json").write_text(
         json.dumps({"episodes": [{"sim_steps": 300}] * 3})
     )
-    now[0] = 20.0
-    assert time_left.seconds(slots=2) == pytest.approx(20.0)  # 600 w at (1200 w / 20 s) / 2
+    now[0] = 200.0
+    assert time_left.seconds(slots=2) == pytest.approx(200.0)
     (out / jobs[0].key / "results.json").write_text(json.dumps({"episodes": []}))
     assert time_left.seconds(slots=2) == 0.0  # all finished
 
@@ -198,7 +205,7 @@ def test_time_left_from_the_jobs_files(tmp_path):
 @pytest.mark.parametrize(
     ("seconds", "text"),
     [(math.nan, "?"), (4.4, "4 s"), (89.4, "89 s"), (90, "2 min"), (5399, "90 min"),
-     (5400, "1 h 30 min"), (11_100, "3 h 05 min")],
+     (5400, "1 h 30 min"), (11_100, "3 h 05 min"), (math.inf, "?"), (-3, "0 s")],
 )  # fmt: skip
 def test_time_left_reads_like_a_duration(seconds, text):
     from prhea.experiment import duration_text
@@ -209,31 +216,42 @@ def test_time_left_reads_like_a_duration(seconds, text):
 def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
     from prhea.report import tables
 
-    def result(algo, kind, horizon, generations, seed, returns):
+    def result(algo, kind, horizon, generations, seed, returns, max_steps=None):
         episodes = [{"return": r} for r in returns]
         return dict(
             task="Hopper-v5", algo=algo, kind=kind, seed=seed, horizon=horizon,
-            generations=generations, episodes=episodes,
+            generations=generations, episodes=episodes, max_steps=max_steps,
         )  # fmt: skip
 
-    text = tables(
-        [
-            result("rhea-h20", "rhea", 20, 20, 0, [300.0, 310.0]),
-            result("rhea-h20", "rhea", 20, 20, 1, [320.0, 330.0]),
-            result("prhea-short", "prhea", 20, 2, 0, [1000.0]),
-        ]
-    )
+    results = [
+        result("rhea-h20", "rhea", 20, 20, 0, [300.0, 310.0]),
+        result("rhea-h20", "rhea", 20, 20, 1, [320.0, 330.0]),
+        result("rhea-short", "rhea", 50, 50, 0, [20.0], max_steps=15),  # not full episodes
+        result("prhea-ng2", "prhea", 20, 2, 0, [1000.0]),
+    ]
+    text = tables(results)
     table_1, table_2, ours = text.split("## ")[1:]
     assert table_1.startswith("Table I") and table_2.startswith("Table II")
     row = next(line for line in table_1.splitlines() if line.startswith("| Hopper-v5"))
     # RHEA H=20: mean +- std over both seeds' episodes, beside Table I's 285 +- 14
     assert "| 315.0 +- 11.2 (2 seeds, 4 episodes) | 285 +- 14 |" in row
-    assert "| not in this grid | 439 +- 82 |" in row  # RHEA H=50 was not run
+    # RHEA H=50 over 15-step episodes is not the paper's setting
+    assert "| not in this grid | 439 +- 82 |" in row
     row = next(line for line in table_2.splitlines() if line.startswith("| Hopper-v5"))
-    # p-RHEA with NG=2 is not the paper's setting: its number is not put beside the paper's
+    # p-RHEA with NG=2 is not the paper's setting either
     assert row.endswith("| not in this grid | 2795 +- 727 |")
     assert "not run by prhea | 2316 +- 796" in row  # PPO2, the paper's only
     assert "| 1000.0 +- 0.0 (1 seed, 1 episode) | - |" in ours
+    assert "| 20.0 +- 0.0 (1 seed, 1 episode) | - |" in ours
+    # p-RHEA with the paper's settings, trained for less than the paper's 10M
+    results.append(result("prhea-h20", "prhea", 20, 5, 0, [2000.0, 2200.0]))
+    text = tables(results, {("Hopper-v5", "prhea-h20"): [2_000_000]})
+    row = next(line for line in text.split("## ")[2].splitlines() if line.startswith("| Hop"))
+    assert row.endswith(
+        "| 2100.0 +- 100.0 (1 seed, 2 episodes); trained 2M steps, the paper 10M | 2795 +- 727 |"
+    )
+    text = tables(results, {("Hopper-v5", "prhea-h20"): [10_000_000]})
+    assert "| 2100.0 +- 100.0 (1 seed, 2 episodes) | 2795 +- 727 |" in text
 
 
 def test_sigterm_stops_the_grid_and_its_running_training(tmp_path):
@@ -306,5 +324,24 @@ def test_status_says_where_each_job_stands(tmp_path):
     # 5 min of work; on 2 workers no less than seed 1's 3 min
     assert lines[2] == (
         "0 of 2 jobs finished; work left about 5 min on one worker at the speed recorded so "
-        "far, about 3 min with 2 workers"
+        "far, about 3 min with 2 such workers"
     )
+
+
+def test_status_of_a_training_job(tmp_path):
+    from prhea.experiment import Algo, Grid, grid_status
+
+    algo = Algo("p", "prhea", horizon=5, generations=2, budget={"Hopper-v5": 30_000})
+    grid = Grid("g", ("Hopper-v5",), (algo,), (0,), episodes=3, max_steps=10)
+    run = tmp_path / "Hopper-v5" / "p" / "seed0" / "train"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"config": {"env_id": "Hopper-v5", "budget": 0}}))
+    # begun, no training episode finished yet; the run saved the paper's budget (0), 10M
+    assert grid_status(grid, tmp_path)[0] == (
+        "Hopper-v5/p/seed0  started, training 0M/10M steps, episodes 0/3"
+    )
+    (run / "progress.csv").write_text("sim_steps,executed_steps,wall_s\n2500000,900,100.0\n")
+    line = grid_status(grid, tmp_path)[0]
+    # 7.5M steps left at the 2.5M per 100 s recorded: 300 s, plus the episodes' bound
+    assert line.startswith("Hopper-v5/p/seed0  started, training 2.5M/10M steps, episodes 0/3")
+    assert line.endswith("left about 5 min")

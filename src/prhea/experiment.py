@@ -103,6 +103,14 @@ def load_grid(path: Path) -> Grid:
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ExperimentError(f"grid {path} is malformed ({type(exc).__name__}: {exc})") from None
+    for kind, names in (
+        ("task", grid.tasks),
+        ("algo name", [a.name for a in grid.algos]),
+        ("seed", grid.seeds),
+    ):
+        repeated = sorted({str(n) for n in names if names.count(n) > 1})
+        if repeated:  # two jobs would share one directory
+            raise ExperimentError(f"grid {path}: {kind} listed twice: {', '.join(repeated)}")
     for algo in grid.algos:
         if algo.kind not in ("rhea", "prhea"):
             raise ExperimentError(f"grid {path}: algo {algo.name!r} must be rhea or prhea")
@@ -139,6 +147,7 @@ class JobFiles:
     """What a job's files show done: training steps, each finished evaluation episode's
     steps, and the wall seconds the job spent on them."""
 
+    started: bool
     finished: bool
     trained: int
     played: tuple[int, ...]
@@ -181,12 +190,19 @@ def job_cost(job: Job, folder: Path | None = None) -> JobCost:
     episode_bound = _episode_limit(job, spec) * job.algo.generations * population
     training = 0
     if job.algo.kind == "prhea":
-        budget = job.algo.budget.get(job.task, 0)
-        if folder is not None and (folder / "train" / "config.json").exists():
-            saved = json.loads((folder / "train" / "config.json").read_text())
-            budget = int(saved["config"]["budget"])
-        training = budget or default_budget(job.task)
+        saved = _saved_budget(folder) if folder is not None else None
+        training = saved or job.algo.budget.get(job.task, 0) or default_budget(job.task)
     return JobCost(training, episode_bound * job.algo.horizon, job.episodes)
+
+
+def _saved_budget(folder: Path) -> int | None:
+    """The training budget a job's run saved (a resumed run keeps it), None before it has
+    one."""
+    path = folder / "train" / "config.json"
+    if not path.exists():
+        return None
+    config = json.loads(path.read_text())["config"]
+    return int(config["budget"]) or default_budget(config["env_id"])
 
 
 def read_job_files(folder: Path) -> JobFiles:
@@ -198,7 +214,10 @@ def read_job_files(folder: Path) -> JobFiles:
     else:
         paths = sorted((folder / "episodes").glob("episode*.json"))
         episodes = [json.loads(path.read_text()) for path in paths]
+    if episodes:  # evaluation starts once training is over, after its last progress row
+        trained = max(trained, _saved_budget(folder) or 0)
     return JobFiles(
+        (folder / "train" / "config.json").exists() or bool(episodes) or results.exists(),
         results.exists(),
         trained,
         tuple(int(e["sim_steps"]) for e in episodes),
@@ -229,6 +248,9 @@ def _training_progress(run_dir: Path) -> tuple[int, float]:
     return 0, 0.0
 
 
+JobRow = tuple[Job, JobFiles, float]  # a job, its files, its unplayed episodes' expected steps
+
+
 class TimeLeft:
     """A grid's time left, from its jobs' files.
 
@@ -241,7 +263,9 @@ class TimeLeft:
     worker. The time left is the work left at that rate, but no less than the largest job's
     work left on one of the `slots` workers, which is how a grid ends."""
 
-    def __init__(self, jobs: list[Job], out: Path, clock=time.perf_counter) -> None:
+    def __init__(
+        self, jobs: list[Job], out: Path, clock: Callable[[], float] = time.perf_counter
+    ) -> None:
         self.jobs, self.out, self.clock = jobs, out, clock
         self.costs = {job.key: job_cost(job, out / job.key) for job in jobs}
         self.step_seconds = {job.task: _task_facts(job.task)[2] for job in jobs}
@@ -257,10 +281,11 @@ class TimeLeft:
             self._finished[job.key] = files
         return files
 
-    def work(self) -> tuple[float, dict[str, float]]:
-        """(work done, each job's work left), in seconds of raw MuJoCo on one core."""
+    def work(self, rows: list[JobRow] | None = None) -> tuple[float, dict[str, float]]:
+        """(work done, each job's work left), in seconds of raw MuJoCo on one core, from
+        `rows` (`jobs_files()`, read now if not given)."""
         done, left = 0.0, {}
-        for job, files, per_episode in self.jobs_files():
+        for job, files, per_episode in rows if rows is not None else self.jobs_files():
             cost, weight = self.costs[job.key], self.step_seconds[job.task]
             trained = min(files.trained, cost.training)
             done += weight * (trained + sum(files.played))
@@ -272,7 +297,7 @@ class TimeLeft:
             )
         return done, left
 
-    def jobs_files(self) -> list[tuple[Job, JobFiles, float]]:
+    def jobs_files(self) -> list[JobRow]:
         """Each job, its files, and the steps its unplayed episodes are expected to cost."""
         files = {job.key: self.files(job) for job in self.jobs}
         played: dict[tuple[str, str], list[int]] = {}
@@ -285,10 +310,10 @@ class TimeLeft:
             rows.append((job, files[job.key], per_episode))
         return rows
 
-    def recorded_speed(self) -> float | None:
+    def recorded_speed(self, rows: list[JobRow] | None = None) -> float | None:
         """Work per wall second of one job, over all the work the files record."""
         work = wall = 0.0
-        for job, files, _ in self.jobs_files():
+        for job, files, _ in rows if rows is not None else self.jobs_files():
             trained = min(files.trained, self.costs[job.key].training)
             work += self.step_seconds[job.task] * (trained + sum(files.played))
             wall += files.wall_s
@@ -297,21 +322,32 @@ class TimeLeft:
     def seconds(self, slots: int) -> float:
         """The estimated time left; NaN while nothing gives a rate."""
         done, left = self.work()
-        if not any(left.values()):
-            return 0.0
-        rate = (done - self.done_at_start) / max(self.clock() - self.started, 1e-9)
-        if rate <= 0:
+        elapsed = self.clock() - self.started
+        rate = (done - self.done_at_start) / elapsed if elapsed > 0 else 0.0
+        if elapsed < MEASURE_AFTER_S or rate <= 0:  # too soon for this run's own rate
             speed = self.recorded_speed()
-            if speed is None:
-                return math.nan
-            rate = speed * slots
-        return max(sum(left.values()) / rate, max(left.values()) * slots / rate)
+            rate = speed * slots if speed else math.nan
+        return time_left_at(left, rate, slots)
+
+
+MEASURE_AFTER_S = 30.0  # a run's own rate counts once it has run this long
+
+
+def time_left_at(left: dict[str, float], rate: float, slots: int) -> float:
+    """Seconds to do each job's work `left` at `rate` (work per second, over `slots`
+    workers): no less than the largest job on one worker, which is how a grid ends."""
+    if not any(left.values()):
+        return 0.0
+    if not rate > 0:
+        return math.nan
+    return max(sum(left.values()) / rate, max(left.values()) * slots / rate)
 
 
 def duration_text(seconds: float) -> str:
     """A time as a person reads it: 40 s, 25 min, 3 h 05 min; "?" for NaN."""
-    if math.isnan(seconds):
+    if not math.isfinite(seconds):
         return "?"
+    seconds = max(seconds, 0.0)
     if seconds < 90:
         return f"{seconds:.0f} s"
     if seconds < 5400:
@@ -322,31 +358,33 @@ def duration_text(seconds: float) -> str:
 
 def grid_status(grid: Grid, out: Path, workers: int | None = None) -> list[str]:
     """Where a grid stands, as lines for a person: each job's training steps and episodes,
-    and the work left at the speed the finished work recorded."""
+    and the time left at the speed the jobs' files record (per job, as they ran)."""
     jobs = jobs_of(grid)
     workers = max(1, min(workers or default_threads(), len(jobs)))
     time_left = TimeLeft(jobs, out)
-    _, left = time_left.work()
-    speed = time_left.recorded_speed()
+    rows = time_left.jobs_files()  # read once, so that all the lines agree
+    _, left = time_left.work(rows)
+    speed = time_left.recorded_speed(rows)
     width = max(len(job.key) for job in jobs)
     lines, finished = [], 0
-    for job, files, _ in time_left.jobs_files():
+    for job, files, _ in rows:
         finished += files.finished
         cost = time_left.costs[job.key]
-        parts = ["finished" if files.finished else "started" if files.wall_s else "not started"]
-        if cost.training:  # a finished job trained its budget; its last row may be short of it
-            trained = cost.training if files.finished else min(files.trained, cost.training)
-            parts.append(f"training {trained / 1e6:.2f}M/{cost.training / 1e6:g}M steps")
+        parts = ["finished" if files.finished else "started" if files.started else "not started"]
+        if cost.training:
+            trained = min(files.trained, cost.training)
+            parts.append(f"training {trained / 1e6:.3g}M/{cost.training / 1e6:.3g}M steps")
         parts.append(f"episodes {len(files.played)}/{cost.episodes}")
         if not files.finished and speed:
             parts.append(f"left about {duration_text(left[job.key] / speed)}")
         lines.append(f"{job.key:<{width}}  " + ", ".join(parts))
     summary = f"{finished} of {len(jobs)} jobs finished"
     if speed and finished < len(jobs):
-        alone, together = sum(left.values()) / speed, time_left.seconds(workers)
+        alone = sum(left.values()) / speed
+        together = time_left_at(left, speed * workers, workers)
         summary += (
             f"; work left about {duration_text(alone)} on one worker at the speed recorded "
-            f"so far, about {duration_text(together)} with {workers} workers"
+            f"so far, about {duration_text(together)} with {workers} such workers"
         )
     return [*lines, summary]
 
@@ -406,6 +444,7 @@ def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
         "seed": job.seed,
         "horizon": job.algo.horizon,
         "generations": job.algo.generations,
+        "max_steps": job.max_steps,
         "episodes": episodes,
         "mean": float(scores.mean()),
         "std": float(scores.std()),
@@ -493,17 +532,19 @@ def run_experiment(
             results[job.key] = json.loads(path.read_text())
         else:
             pending.append(job)
-    time_left = TimeLeft(jobs, out)
-    left_at_start = time_left.work()[1]
-    pending.sort(key=lambda j: left_at_start[j.key], reverse=True)
+    try:
+        time_left: TimeLeft | None = TimeLeft(jobs, out)
+        left_at_start = time_left.work()[1]
+        pending.sort(key=lambda j: left_at_start[j.key], reverse=True)
+    except Exception:  # a job file it cannot read: the jobs say so themselves, in grid order
+        time_left = None
 
     def report(running: int, slots: int) -> None:
         if progress is None:
             return
-        try:
-            seconds = time_left.seconds(slots)
-        except Exception:  # a file read mid-write must not stop a long grid
-            seconds = math.nan
+        seconds = math.nan
+        with contextlib.suppress(Exception):  # a file read mid-write must not stop a grid
+            seconds = time_left.seconds(slots) if time_left is not None else math.nan
         progress(len(results), running, len(jobs), seconds)
 
     report(0, workers)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from prhea.config import default_budget
+from prhea.experiment import duration_text
 from prhea.files import atomic_write_bytes, save_png
 
 # The paper's numbers (its -v2 tasks, Tables I and II), for reference beside ours. PPO2 is
@@ -73,7 +74,11 @@ def load_results(experiment: Path) -> list[dict]:
 
 
 def paper_column(result: dict) -> str | None:
-    """The paper's column that a job's settings reproduce, if any."""
+    """The paper's column whose planner settings a job plays with, if any: the kind,
+    horizon and generations, over full-length episodes. (p-RHEA's training budget may still
+    differ from the paper's; `tables` says so in the cell.)"""
+    if result.get("max_steps") is not None:
+        return None
     return PAPER_SETTINGS.get((result["kind"], result["horizon"], result["generations"]))
 
 
@@ -92,10 +97,17 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("s" if n != 1 else "")
 
 
-def tables(results: list[dict]) -> str:
+def tables(results: list[dict], budgets: dict[tuple[str, str], list[int]] | None = None) -> str:
     """Markdown: Tables I and II in the paper's layout (one row per task of the grid; ours
-    beside the paper's for each of its columns), then every algorithm of the grid."""
+    beside the paper's for each of its columns, from the grid's first algorithm with those
+    settings), then every algorithm of the grid. `budgets[(task, algo)]` is the training
+    budget of p-RHEA runs; where it is not the paper's, the cell says so."""
+    budgets = budgets or {}
     tasks = list(dict.fromkeys(r["task"] for r in results))
+    algos = list(dict.fromkeys(r["algo"] for r in results))
+    column_algo = {}  # the paper's column -> the grid's first algorithm with its settings
+    for r in results:
+        column_algo.setdefault(paper_column(r), r["algo"])
     sections = []
     for title, columns in PAPER_TABLES:
         lines = [
@@ -107,12 +119,15 @@ def tables(results: list[dict]) -> str:
         for task in tasks:
             cells = []
             for column in columns:
-                runs = [r for r in results if r["task"] == task and paper_column(r) == column]
+                algo = column_algo.get(column)
+                runs = [r for r in results if r["task"] == task and r["algo"] == algo]
                 ours = "not run by prhea" if column == "PPO2" else _cell(runs)
+                trained, paper = budgets.get((task, algo), []), default_budget(task)
+                if runs and trained and trained != [paper]:
+                    ours += f"; trained {_millions(trained)} steps, the paper {_millions([paper])}"
                 cells.append(f"{ours} | {PAPER[column].get(task, '-')}")
             lines.append(f"| {task} | " + " | ".join(cells) + " |")
         sections.append("\n".join(lines))
-    algos = list(dict.fromkeys(r["algo"] for r in results))
     lines = [
         "## Every algorithm of this grid",
         "",
@@ -124,7 +139,7 @@ def tables(results: list[dict]) -> str:
         for algo in algos:
             runs = [r for r in results if r["task"] == task and r["algo"] == algo]
             column = paper_column(runs[0]) if runs else None
-            paper = PAPER[column].get(task, "-") if column else "-"
+            paper = PAPER[column].get(task, "-") if column and column_algo[column] == algo else "-"
             cells.append(f"{_cell(runs) if runs else '-'} | {paper}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     sections.append("\n".join(lines))
@@ -134,8 +149,9 @@ def tables(results: list[dict]) -> str:
     )
     note = (
         "Mean +- std over all evaluation episodes of all training seeds. The paper's numbers "
-        "are for the -v2 tasks, over 5 runs (Table I) and 25 episodes (Table II); a paper "
-        f"column shows ours only where the settings match it. Settings: {settings}."
+        "are for the -v2 tasks, over 5 runs (Table I) and 25 runs (Table II). A paper column "
+        "shows ours where we played with its settings (kind, H, NG, full-length episodes); "
+        f"a p-RHEA cell says when our training budget was not the paper's. Settings: {settings}."
     )
     return "\n\n".join([note, *sections]) + "\n"
 
@@ -145,45 +161,54 @@ def job_time(experiment: Path, results: list[dict]) -> tuple[float, float]:
     resumes) and playing their evaluation episodes, summed over the jobs."""
     training = 0.0
     for r in results:
-        path = experiment / r["task"] / r["algo"] / f"seed{r['seed']}" / "train" / "progress.csv"
-        if path.exists():
-            rows = list(csv.DictReader(path.open()))
-            training += float(rows[-1]["wall_s"]) if rows else 0.0
+        path = _run_dir(experiment, r) / "train" / "progress.csv"
+        rows = _read_csv(path) if path.exists() else []
+        training += float(rows[-1]["wall_s"]) if rows else 0.0
     playing = sum(e.get("wall_s", 0.0) for r in results for e in r["episodes"])
     return training, playing
 
 
-def training_budgets(experiment: Path, results: list[dict]) -> dict[str, list[int]]:
-    """The training budgets (simulator steps) of the finished jobs' runs, per task."""
-    budgets: dict[str, set[int]] = {}
+def training_budgets(experiment: Path, results: list[dict]) -> dict[tuple[str, str], list[int]]:
+    """The training budgets (simulator steps) of the finished jobs' runs, per (task, algo)."""
+    budgets: dict[tuple[str, str], set[int]] = {}
     for r in results:
-        path = experiment / r["task"] / r["algo"] / f"seed{r['seed']}" / "train" / "config.json"
+        path = _run_dir(experiment, r) / "train" / "config.json"
         if path.exists():
             config = json.loads(path.read_text())["config"]
             budget = config["budget"] or default_budget(r["task"])
-            budgets.setdefault(r["task"], set()).add(int(budget))
-    return {task: sorted(b) for task, b in budgets.items()}
+            budgets.setdefault((r["task"], r["algo"]), set()).add(int(budget))
+    return {key: sorted(b) for key, b in budgets.items()}
 
 
-def _hours(seconds: float) -> str:
-    return f"{seconds / 3600:.1f} h"
+def _millions(steps: list[int]) -> str:
+    return "/".join(f"{b / 1e6:g}M" for b in steps)
 
 
-def curves(experiment: Path, out: Path) -> bool:
-    """Figure 2: training score against simulator steps, mean and std over seeds, per task."""
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def _run_dir(experiment: Path, result: dict) -> Path:
+    return experiment / result["task"] / result["algo"] / f"seed{result['seed']}"
+
+
+def curves(experiment: Path, results: list[dict], out: Path) -> bool:
+    """Figure 2: training score against simulator steps of the finished p-RHEA jobs, mean
+    and std over seeds, one panel per task (a line per algorithm)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-    for path in sorted(experiment.glob("*/*/seed*/train/progress.csv")):
-        rows = list(csv.DictReader(path.open()))
+    runs: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]] = {}
+    for r in results:
+        path = _run_dir(experiment, r) / "train" / "progress.csv"
+        rows = _read_csv(path) if path.exists() else []
         if rows:
-            task = path.parts[-5]
-            x = np.array([float(r["sim_steps"]) for r in rows])
-            y = np.array([float(r["score"]) for r in rows])
-            runs.setdefault(task, []).append((x, y))
+            x = np.array([float(row["sim_steps"]) for row in rows])
+            y = np.array([float(row["score"]) for row in rows])
+            runs.setdefault(r["task"], {}).setdefault(r["algo"], []).append((x, y))
     if not runs:
         return False
     ncols = 2 if len(runs) == 4 else min(len(runs), 3)
@@ -193,13 +218,17 @@ def curves(experiment: Path, out: Path) -> bool:
     )
     for ax in axes.flat[len(runs) :]:
         ax.set_visible(False)
-    for ax, (task, series) in zip(axes.flat[: len(runs)], sorted(runs.items()), strict=True):
-        end = min(x[-1] for x, _ in series)
-        grid = np.linspace(0, end, 100)
-        curves_ = np.array([np.interp(grid, x, y) for x, y in series])
-        mean, std = curves_.mean(0), curves_.std(0)
-        ax.plot(grid / 1e6, mean, label=f"p-RHEA, mean of {_count(len(series), 'seed')}")
-        ax.fill_between(grid / 1e6, mean - std, mean + std, alpha=0.25, label="+- 1 std")
+    for ax, (task, by_algo) in zip(axes.flat[: len(runs)], runs.items(), strict=True):
+        for i, (algo, series) in enumerate(by_algo.items()):
+            end = min(x[-1] for x, _ in series)  # the mean covers what all seeds reached
+            grid = np.linspace(0, end, 100)
+            curves_ = np.array([np.interp(grid, x, y) for x, y in series])
+            mean, std = curves_.mean(0), curves_.std(0)
+            seeds = _count(len(series), "seed")
+            ax.plot(grid / 1e6, mean, color=f"C{i}", label=f"{algo}, mean of {seeds}")
+            ax.fill_between(
+                grid / 1e6, mean - std, mean + std, color=f"C{i}", alpha=0.25, label="+- 1 std"
+            )
         ax.set_title(f"{task}: p-RHEA training")
         ax.set_xlabel("simulator steps (millions)")
         ax.set_ylabel("training episode score (env reward)")
@@ -258,14 +287,7 @@ def scores(results: list[dict], out: Path) -> None:
 
 
 def _first_episode(experiment: Path, result: dict) -> Path:
-    return (
-        experiment
-        / result["task"]
-        / result["algo"]
-        / f"seed{result['seed']}"
-        / "episodes"
-        / "episode0.npz"
-    )
+    return _run_dir(experiment, result) / "episodes" / "episode0.npz"
 
 
 def reward_trace(experiment: Path, results: list[dict], task: str, out: Path) -> bool:
@@ -352,22 +374,21 @@ def write_report(
     training, playing = job_time(experiment, results)
     cost = (
         f"Job time, summed over the {len(results)} finished jobs (a grid runs several at "
-        f"once): training {_hours(training)}, evaluation episodes {_hours(playing)}, in all "
-        f"{_hours(training + playing)}.\n"
+        f"once): training {duration_text(training)}, evaluation episodes "
+        f"{duration_text(playing)}, in all {duration_text(training + playing)}.\n"
     )
-    budgets = ", ".join(
-        f"{task} {'/'.join(f'{b / 1e6:g}M' for b in steps)}"
-        for task, steps in training_budgets(experiment, results).items()
-    )
+    budgets = training_budgets(experiment, results)
     if budgets:
+        listed = ", ".join(f"{task} ({algo}) {_millions(b)}" for (task, algo), b in budgets.items())
         cost = (
-            f"p-RHEA trained for {budgets} simulator steps (the paper: 10M, and 50M for Ant, "
+            f"p-RHEA trained for {listed} simulator steps (the paper: 10M, and 50M for Ant, "
             f"HalfCheetah, Humanoid and Swimmer).\n\n" + cost
         )
-    atomic_write_bytes(written[0], ("# Results\n\n" + tables(results) + "\n" + cost).encode())
+    text = "# Results\n\n" + tables(results, budgets) + "\n" + cost
+    atomic_write_bytes(written[0], text.encode())
     scores(results, out / "scores.png")
     written.append(out / "scores.png")
-    if curves(experiment, out / "curves.png"):
+    if curves(experiment, results, out / "curves.png"):
         written.append(out / "curves.png")
     task = trace_task if any(r["task"] == trace_task for r in results) else results[0]["task"]
     if reward_trace(experiment, results, task, out / "reward_trace.png"):
