@@ -549,8 +549,9 @@ def run_experiment(
 
     report(0, workers)
     if ray_address is not None:
-        for job, result in _run_on_ray(pending, out, threads, ray_address, report):
-            results[job.key] = result
+        with _sigterm_interrupts():  # so that a SIGTERM still shuts Ray down
+            for job, result in _run_on_ray(pending, out, threads, ray_address, report):
+                results[job.key] = result
         report(0, workers)
         return [results[job.key] for job in jobs]
     # spawn, not fork: the parent may hold MuJoCo or JAX threads
@@ -648,14 +649,20 @@ def _run_on_ray(
             slots = max(1, int(ray.cluster_resources().get("CPU", threads)) // threads)
         except Exception:  # only the progress display needs it
             slots = 1
-        while remaining:
-            report(min(len(remaining), slots), slots)
-            done, remaining = ray.wait(remaining, num_returns=1, timeout=PROGRESS_EVERY_S)
-            if not done:
-                continue
-            job = refs[done[0]]
-            result, files = ray.get(done[0])
-            _write_tree(out / job.key, files)
-            yield job, result
+        try:
+            while remaining:
+                report(min(len(remaining), slots), slots)
+                done, remaining = ray.wait(remaining, num_returns=1, timeout=PROGRESS_EVERY_S)
+                if not done:
+                    continue
+                job = refs[done[0]]
+                result, files = ray.get(done[0])
+                _write_tree(out / job.key, files)
+                yield job, result
+        except BaseException:  # on a cluster, tasks outlive the driver unless cancelled
+            for ref in remaining:
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref, force=True)
+            raise
     finally:
         ray.shutdown()
