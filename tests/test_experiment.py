@@ -173,35 +173,31 @@ def test_time_left_from_the_jobs_files(tmp_path):
         summary = {"sim_steps": sim_steps, "wall_s": wall_s}
         (folder / "episodes" / f"episode{i}.json").write_text(json.dumps(summary))
 
-    out, now = tmp_path, [0.0]
     algo = Algo("r", "rhea", horizon=5, generations=2)
     jobs = [Job("Hopper-v5", algo, seed, 3, 10) for seed in (0, 1)]  # 1200 steps at most
-    time_left = TimeLeft(jobs, out, clock=lambda: now[0])
+    time_left = TimeLeft(jobs, tmp_path)
     w = time_left.step_seconds["Hopper-v5"]  # seconds per simulator step
     done, left = time_left.work()
     assert done == 0 and left == {j.key: pytest.approx(3 * 1200 * w) for j in jobs}
-    assert math.isnan(time_left.seconds(slots=2))  # nothing gives a rate yet
+    assert math.isnan(time_left.seconds(slots=2))  # nothing recorded gives a speed yet
     # seed 0 played an episode that ended early, in 10 s: the other five are expected to
     # cost as much, the mean of this task and algorithm's episodes
-    play(out / jobs[0].key, 0, 300, wall_s=10.0)
-    now[0] = 10.0
+    play(tmp_path / jobs[0].key, 0, 300, wall_s=10.0)
     done, left = time_left.work()
     assert done == pytest.approx(300 * w)
     assert left[jobs[0].key] == pytest.approx(2 * 300 * w)
     assert left[jobs[1].key] == pytest.approx(3 * 300 * w)
-    # too soon for the run's own rate: the recorded 300 w per 10 s, on each of 2 workers;
-    # 1500 w of work at 60 w/s is 25 s, but seed 1's 900 w on one worker takes 30 s
+    assert time_left.recorded_speed() == pytest.approx(30 * w)  # 300 w per 10 s
+    # 1500 w at 30 w/s on each of 2 workers is 25 s, but seed 1's 900 w on one takes 30 s
     assert time_left.seconds(slots=2) == pytest.approx(30.0)
-    now[0] = 100.0  # the run's own rate: 300 w in 100 s; seed 1 alone takes 600 s
-    assert time_left.seconds(slots=2) == pytest.approx(600.0)
-    # seed 1 finished: 1200 w in 200 s, and what is left is seed 0's 600 w on one worker
-    (out / jobs[1].key).mkdir(parents=True)
-    (out / jobs[1].key / "results.json").write_text(
-        json.dumps({"episodes": [{"sim_steps": 300}] * 3})
+    assert time_left.seconds(slots=1) == pytest.approx(50.0)
+    # seed 1 finished, its 900 w in 60 s: 1200 w in 70 s, and seed 0's 600 w are left
+    (tmp_path / jobs[1].key).mkdir(parents=True)
+    (tmp_path / jobs[1].key / "results.json").write_text(
+        json.dumps({"episodes": [{"sim_steps": 300, "wall_s": 20.0}] * 3})
     )
-    now[0] = 200.0
-    assert time_left.seconds(slots=2) == pytest.approx(200.0)
-    (out / jobs[0].key / "results.json").write_text(json.dumps({"episodes": []}))
+    assert time_left.seconds(slots=2) == pytest.approx(600 / (1200 / 70))
+    (tmp_path / jobs[0].key / "results.json").write_text(json.dumps({"episodes": []}))
     assert time_left.seconds(slots=2) == 0.0  # all finished
 
 

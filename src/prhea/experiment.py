@@ -258,20 +258,17 @@ class TimeLeft:
     measured cost per step, so that a Humanoid step weighs more than a Swimmer step. An
     evaluation episode not yet played is expected to cost what the finished episodes of the
     same task and algorithm cost on average (Hopper's RHEA episodes end early), else its
-    full-length bound. The rate is this run's work done per second or, before this run has
-    done any, the work the jobs' files record per second of their wall time, once per
-    worker. The time left is the work left at that rate, but no less than the largest job's
-    work left on one of the `slots` workers, which is how a grid ends."""
+    full-length bound. The speed is the work the jobs' files record per second of their wall
+    time, one job at a time; it is steadier than the rate of the last minutes, which moves in
+    steps of whole training or evaluation episodes. The time left is the work left at that
+    speed on each of `slots` workers, but no less than the largest job's work left on one,
+    which is how a grid ends."""
 
-    def __init__(
-        self, jobs: list[Job], out: Path, clock: Callable[[], float] = time.perf_counter
-    ) -> None:
-        self.jobs, self.out, self.clock = jobs, out, clock
+    def __init__(self, jobs: list[Job], out: Path) -> None:
+        self.jobs, self.out = jobs, out
         self.costs = {job.key: job_cost(job, out / job.key) for job in jobs}
         self.step_seconds = {job.task: _task_facts(job.task)[2] for job in jobs}
         self._finished: dict[str, JobFiles] = {}
-        self.started = clock()
-        self.done_at_start, _ = self.work()
 
     def files(self, job: Job) -> JobFiles:
         if job.key in self._finished:
@@ -320,17 +317,11 @@ class TimeLeft:
         return work / wall if wall > 0 else None
 
     def seconds(self, slots: int) -> float:
-        """The estimated time left; NaN while nothing gives a rate."""
-        done, left = self.work()
-        elapsed = self.clock() - self.started
-        rate = (done - self.done_at_start) / elapsed if elapsed > 0 else 0.0
-        if elapsed < MEASURE_AFTER_S or rate <= 0:  # too soon for this run's own rate
-            speed = self.recorded_speed()
-            rate = speed * slots if speed else math.nan
-        return time_left_at(left, rate, slots)
-
-
-MEASURE_AFTER_S = 30.0  # a run's own rate counts once it has run this long
+        """The estimated time left on `slots` workers; NaN before the files record any work."""
+        rows = self.jobs_files()
+        _, left = self.work(rows)
+        speed = self.recorded_speed(rows)
+        return time_left_at(left, speed * slots if speed else math.nan, slots)
 
 
 def time_left_at(left: dict[str, float], rate: float, slots: int) -> float:
