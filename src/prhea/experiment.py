@@ -3,8 +3,10 @@
 A grid comes from a TOML file (see `examples/`). Every job writes its own directory under
 the experiment directory: `train/` (a training run, for p-RHEA) and `results.json` (the
 real-play episodes). A job with `results.json` is finished and is skipped on a rerun; an
-interrupted training run is resumed (`prhea.train`). Jobs run in a local process pool, and
-the machine's cores are split between the concurrent jobs.
+interrupted training run is resumed (`prhea.train`), and an interrupted job replays only
+its unfinished episodes. Jobs run in a local process pool (or on Ray), the most work first,
+with the machine's cores split between the concurrent jobs. `TimeLeft` reads the time left
+off the jobs' files; Ctrl-C or SIGTERM stops the grid and its running jobs cleanly.
 """
 
 from __future__ import annotations
