@@ -315,10 +315,10 @@ def reward_trace(experiment: Path, results: list[dict], task: str, out: Path) ->
         ax.plot(steps, 10 * rewards, color="tab:blue", lw=0.8, label="reward per step x 10")
         ax.plot(steps, np.cumsum(rewards), color="tab:red", label="cumulative reward")
         ax.set_title(f"{task}: {algo}, one evaluation episode")
-        ax.set_xlabel("env step")
         ax.set_ylabel("reward (env units)")
         ax.grid(alpha=0.3)
         ax.legend()
+    axes[-1, 0].set_xlabel("env step")  # the panels share the x-axis
     fig.tight_layout()
     save_png(fig, out)
     return True
