@@ -1,6 +1,7 @@
 """`prhea play`: JSON output, saved trajectories that replay exactly, determinism, all 8 tasks."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -87,6 +88,43 @@ def test_video_records_the_first_episode(tmp_path):
     steps = json.loads(result.stdout)["episodes"][0]["length"]
     assert frames.shape[0] == steps + 1  # the reset frame and one per step
     assert frames.std() > 1  # not a blank image
+
+
+FOLLOW_SCRIPT = """
+import sys
+from pathlib import Path
+import gymnasium as gym, imageio.v3 as iio, numpy as np
+from prhea.play import NoRenderingError, VideoRecorder
+env = gym.make("Hopper-v5", render_mode="rgb_array", width=160, height=120)
+env.reset(seed=0)
+recorder = VideoRecorder(env, Path(sys.argv[1]))
+try:
+    recorder()
+    for _ in range(100):
+        env.unwrapped.data.qpos[0] += 0.05  # slide the hopper 5 m forward
+        env.step(np.zeros(3))
+        recorder()
+except NoRenderingError as exc:
+    print(exc)
+    sys.exit(3)
+recorder.close()
+frames = iio.imread(sys.argv[1]).astype(int)
+orange = (frames[..., 0] - frames[..., 2]) > 60  # the robot's colour, not the floor's
+print(orange[0].sum(), orange[-1].sum())
+"""
+
+
+def test_videos_follow_a_robot_that_walks_away(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-c", FOLLOW_SCRIPT, str(tmp_path / "h.mp4")],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"},
+    )  # fmt: skip
+    if result.returncode == 3:
+        pytest.skip("no OpenGL backend on this machine: " + result.stdout.strip())
+    assert result.returncode == 0, result.stderr
+    first, last = map(int, result.stdout.split())
+    assert first > 50  # the robot is in the first frame
+    assert last > first / 2  # and still in view 5 m later (a fixed camera shows only floor)
 
 
 def test_pretrained_priors_ship_with_the_package():

@@ -191,8 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         metavar="FILE",
         default=None,
-        help="record the first episode as an MP4 (offscreen MuJoCo rendering; MUJOCO_GL "
-        "defaults to egl)",
+        help="record the first episode as an MP4 (offscreen MuJoCo rendering, through the "
+        "model's tracking camera where it has one; MUJOCO_GL defaults to egl)",
     )
     play.add_argument(
         "--json", action="store_true", help="print one JSON object on stdout and nothing else"

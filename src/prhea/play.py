@@ -140,12 +140,33 @@ class NoRenderingError(RuntimeError):
     """No OpenGL backend for offscreen rendering."""
 
 
+def tracking_camera(model) -> int:
+    """The id of the model's first camera that follows the robot (MuJoCo's `track` or
+    `trackcom` mode; Gymnasium's locomotion tasks name theirs "track"), or -1 for none."""
+    import mujoco
+
+    modes = mujoco.mjtCamLight
+    following = {int(modes.mjCAMLIGHT_TRACK), int(modes.mjCAMLIGHT_TRACKCOM)}
+    for cam in range(model.ncam):
+        if int(model.cam_mode[cam]) in following:
+            return cam
+    return -1
+
+
 class VideoRecorder:
-    """Frames of `env.render()` into an MP4 file, written atomically when closed."""
+    """Frames of `env.render()` into an MP4 file, written atomically when closed.
+
+    Where the model has a camera that follows the robot, the frames come from it:
+    Gymnasium's default free camera stays where the episode started, and a Hopper leaves its
+    view within a few seconds."""
 
     def __init__(self, env: gym.Env, path: Path) -> None:
         import imageio.v2 as imageio
 
+        renderer = getattr(env.unwrapped, "mujoco_renderer", None)
+        # camera_id -1 is the free camera, Gymnasium's choice where none was asked for
+        if renderer is not None and renderer.camera_id == -1:
+            renderer.camera_id = tracking_camera(env.unwrapped.model)
         self.env, self.path = env, Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(
