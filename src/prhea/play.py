@@ -14,12 +14,16 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import gymnasium as gym
 import numpy as np
 
 from prhea.files import atomic_write_bytes, default_mode
 from prhea.planner import Planner
+
+if TYPE_CHECKING:
+    import mujoco
 
 
 class ForwardModelMismatchError(RuntimeError):
@@ -140,7 +144,7 @@ class NoRenderingError(RuntimeError):
     """No OpenGL backend for offscreen rendering."""
 
 
-def tracking_camera(model) -> int:
+def tracking_camera(model: mujoco.MjModel) -> int:
     """The id of the model's first camera that follows the robot (MuJoCo's `track` or
     `trackcom` mode; Gymnasium's locomotion tasks name theirs "track"), or -1 for none."""
     import mujoco
