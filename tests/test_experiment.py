@@ -152,17 +152,17 @@ def test_job_cost_bounds_the_simulator_steps_of_a_job(tmp_path):
 
 
 def test_training_progress_ignores_a_row_being_written(tmp_path):
-    from prhea.experiment import _training_progress
+    from prhea.experiment import training_progress
 
     path = tmp_path / "progress.csv"
-    assert _training_progress(tmp_path) == (0, 0.0)  # no run yet
+    assert training_progress(tmp_path) == (0, 0.0)  # no run yet
     path.write_text("sim_steps,executed_steps,wall_s\n")
-    assert _training_progress(tmp_path) == (0, 0.0)
+    assert training_progress(tmp_path) == (0, 0.0)
     path.write_text("sim_steps,executed_steps,wall_s\n9000,40,3.5\n21")
-    assert _training_progress(tmp_path) == (9000, 3.5)
+    assert training_progress(tmp_path) == (9000, 3.5)
     rows = "".join(f"{i},1,{i / 1000}\n" for i in range(0, 10**6, 7))
     path.write_text("sim_steps,executed_steps,wall_s\n" + rows)
-    assert _training_progress(tmp_path) == (999_999, 999.999)  # the last whole row, from the tail
+    assert training_progress(tmp_path) == (999_999, 999.999)  # the last whole row, from the tail
 
 
 def test_time_left_from_the_jobs_files(tmp_path):

@@ -33,6 +33,7 @@ from prhea.config import default_budget
 from prhea.files import atomic_write_bytes
 from prhea.optim.cmaes import paper_population_size
 from prhea.sim.mujoco import default_threads
+from prhea.stopping import STOP_SIGNALS, handling
 
 
 class ExperimentError(ValueError):
@@ -192,12 +193,12 @@ def job_cost(job: Job, folder: Path | None = None) -> JobCost:
     episode_bound = _episode_limit(job, spec) * job.algo.generations * population
     training = 0
     if job.algo.kind == "prhea":
-        saved = _saved_budget(folder) if folder is not None else None
+        saved = saved_budget(folder) if folder is not None else None
         training = saved or job.algo.budget.get(job.task, 0) or default_budget(job.task)
     return JobCost(training, episode_bound * job.algo.horizon, job.episodes)
 
 
-def _saved_budget(folder: Path) -> int | None:
+def saved_budget(folder: Path) -> int | None:
     """The training budget a job's run saved (a resumed run keeps it), None before it has
     one."""
     path = folder / "train" / "config.json"
@@ -209,7 +210,7 @@ def _saved_budget(folder: Path) -> int | None:
 
 def read_job_files(folder: Path) -> JobFiles:
     """A job folder's progress; a folder that does not exist yet shows nothing done."""
-    trained, training_s = _training_progress(folder / "train")
+    trained, training_s = training_progress(folder / "train")
     results = folder / "results.json"
     if results.exists():
         episodes = json.loads(results.read_text())["episodes"]
@@ -217,7 +218,7 @@ def read_job_files(folder: Path) -> JobFiles:
         paths = sorted((folder / "episodes").glob("episode*.json"))
         episodes = [json.loads(path.read_text()) for path in paths]
     if episodes:  # evaluation starts once training is over, after its last progress row
-        trained = max(trained, _saved_budget(folder) or 0)
+        trained = max(trained, saved_budget(folder) or 0)
     return JobFiles(
         (folder / "train" / "config.json").exists() or bool(episodes) or results.exists(),
         results.exists(),
@@ -227,7 +228,7 @@ def read_job_files(folder: Path) -> JobFiles:
     )
 
 
-def _training_progress(run_dir: Path) -> tuple[int, float]:
+def training_progress(run_dir: Path) -> tuple[int, float]:
     """(simulator steps, wall seconds) of a training run's last whole progress row; zeros
     before its first."""
     try:
@@ -311,12 +312,10 @@ class TimeLeft:
 
     def recorded_speed(self, rows: list[JobRow] | None = None) -> float | None:
         """Work per wall second of one job, over all the work the files record."""
-        work = wall = 0.0
-        for job, files, _ in rows if rows is not None else self.jobs_files():
-            trained = min(files.trained, self.costs[job.key].training)
-            work += self.step_seconds[job.task] * (trained + sum(files.played))
-            wall += files.wall_s
-        return work / wall if wall > 0 else None
+        rows = rows if rows is not None else self.jobs_files()
+        done, _ = self.work(rows)
+        wall = sum(files.wall_s for _, files, _ in rows)
+        return done / wall if wall > 0 else None
 
     def seconds(self, slots: int) -> float:
         """The estimated time left on `slots` workers; NaN before the files record any work."""
@@ -451,9 +450,6 @@ PROGRESS_EVERY_S = 10.0  # how often a running grid's progress is refreshed
 STOP_FILE = ".stop"  # written into the experiment directory when the grid is interrupted
 
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
 def _ignore_stop_signals() -> None:
     """A pool worker's initializer: between jobs it ignores SIGINT and SIGTERM. A worker
     killed while it waits for a job would die holding the pool's queue lock, and the
@@ -467,12 +463,8 @@ def _run_job_in_worker(job: Job, out: str, experiment: str, threads: int) -> dic
     if (Path(experiment) / STOP_FILE).exists():
         raise JobInterruptedError(f"{job.key}: not started, the grid was interrupted")
     # During the job a stop signal interrupts it (a training's own handler checkpoints first)
-    previous = {s: signal.signal(s, signal.default_int_handler) for s in STOP_SIGNALS}
-    try:
+    with handling(signal.default_int_handler):
         return run_job(job, Path(out), threads)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
 
 
 def _read_tree(folder: Path) -> dict[str, bytes]:
@@ -587,17 +579,13 @@ def _stop_pool(pool: ProcessPoolExecutor, stop_file: Path) -> None:
     and stop, and an evaluation loses only its unfinished episode. That takes seconds, so
     further signals are ignored meanwhile rather than cut it short."""
     stop_file.touch()
-    previous = {s: signal.signal(s, signal.SIG_IGN) for s in STOP_SIGNALS}
-    try:
+    with handling(signal.SIG_IGN):
         # the pool's own worker processes (CPython keeps them in `_processes`); idle ones
         # ignore the signal
         for process in list(getattr(pool, "_processes", {}).values()):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(process.pid, signal.SIGTERM)
         pool.shutdown(wait=True, cancel_futures=True)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
 
 
 @contextlib.contextmanager
@@ -610,11 +598,8 @@ def _sigterm_interrupts() -> Iterator[None]:
     def interrupt(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
 
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
+    with handling(interrupt, (signal.SIGTERM,)):
         yield
-    finally:
-        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
 def _run_on_ray(

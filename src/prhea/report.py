@@ -7,11 +7,12 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from prhea.config import default_budget
-from prhea.experiment import duration_text
+from prhea.experiment import duration_text, saved_budget, training_progress
 from prhea.files import atomic_write_bytes, save_png
 
 # The paper's numbers (its -v2 tasks, Tables I and II), for reference beside ours. PPO2 is
@@ -82,11 +83,21 @@ def paper_column(result: dict) -> str | None:
     return PAPER_SETTINGS.get((result["kind"], result["horizon"], result["generations"]))
 
 
+def _runs(results: list[dict], task: str, algo: str | None) -> list[dict]:
+    """The jobs of `results` that ran `algo` on `task`, one per seed."""
+    return [r for r in results if r["task"] == task and r["algo"] == algo]
+
+
+def _returns(runs: list[dict]) -> np.ndarray:
+    """The returns of all evaluation episodes of `runs`."""
+    return np.array([e["return"] for r in runs for e in r["episodes"]])
+
+
 def _cell(runs: list[dict]) -> str:
     """mean +- std over all evaluation episodes of all seeds."""
     if not runs:
         return "not in this grid"
-    scores = np.array([e["return"] for r in runs for e in r["episodes"]])
+    scores = _returns(runs)
     return (
         f"{scores.mean():.1f} +- {scores.std():.1f} "
         f"({_count(len(runs), 'seed')}, {_count(scores.size, 'episode')})"
@@ -120,7 +131,7 @@ def tables(results: list[dict], budgets: dict[tuple[str, str], list[int]] | None
             cells = []
             for column in columns:
                 algo = column_algo.get(column)
-                runs = [r for r in results if r["task"] == task and r["algo"] == algo]
+                runs = _runs(results, task, algo)
                 ours = "not run by prhea" if column == "PPO2" else _cell(runs)
                 trained, paper = budgets.get((task, algo), []), default_budget(task)
                 if runs and trained and trained != [paper]:
@@ -137,7 +148,7 @@ def tables(results: list[dict], budgets: dict[tuple[str, str], list[int]] | None
     for task in tasks:
         cells = []
         for algo in algos:
-            runs = [r for r in results if r["task"] == task and r["algo"] == algo]
+            runs = _runs(results, task, algo)
             column = paper_column(runs[0]) if runs else None
             paper = PAPER[column].get(task, "-") if column and column_algo[column] == algo else "-"
             cells.append(f"{_cell(runs) if runs else '-'} | {paper}")
@@ -159,11 +170,7 @@ def tables(results: list[dict], budgets: dict[tuple[str, str], list[int]] | None
 def job_time(experiment: Path, results: list[dict]) -> tuple[float, float]:
     """Seconds the finished jobs spent training (each run's last progress row, summed over
     resumes) and playing their evaluation episodes, summed over the jobs."""
-    training = 0.0
-    for r in results:
-        path = _run_dir(experiment, r) / "train" / "progress.csv"
-        rows = _read_csv(path) if path.exists() else []
-        training += float(rows[-1]["wall_s"]) if rows else 0.0
+    training = sum(training_progress(_run_dir(experiment, r) / "train")[1] for r in results)
     playing = sum(e.get("wall_s", 0.0) for r in results for e in r["episodes"])
     return training, playing
 
@@ -172,11 +179,9 @@ def training_budgets(experiment: Path, results: list[dict]) -> dict[tuple[str, s
     """The training budgets (simulator steps) of the finished jobs' runs, per (task, algo)."""
     budgets: dict[tuple[str, str], set[int]] = {}
     for r in results:
-        path = _run_dir(experiment, r) / "train" / "config.json"
-        if path.exists():
-            config = json.loads(path.read_text())["config"]
-            budget = config["budget"] or default_budget(r["task"])
-            budgets.setdefault((r["task"], r["algo"]), set()).add(int(budget))
+        budget = saved_budget(_run_dir(experiment, r))
+        if budget is not None:
+            budgets.setdefault((r["task"], r["algo"]), set()).add(budget)
     return {key: sorted(b) for key, b in budgets.items()}
 
 
@@ -191,6 +196,23 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
 
 def _run_dir(experiment: Path, result: dict) -> Path:
     return experiment / result["task"] / result["algo"] / f"seed{result['seed']}"
+
+
+def _panels(plt: Any, n: int, size: tuple[float, float]) -> tuple[Any, list[Any]]:
+    """A figure of `n` panels of `size` inches, one per task: 2 x 2 for four, else rows of
+    up to three. Returns the figure and its `n` axes (the grid's spare cells are hidden)."""
+    ncols = 2 if n == 4 else min(n, 3)
+    nrows = math.ceil(n / ncols)
+    fig, axes = plt.subplots(
+        nrows,
+        ncols,
+        figsize=(size[0] * ncols, size[1] * nrows),
+        squeeze=False,
+        layout="constrained",
+    )
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    return fig, list(axes.flat[:n])
 
 
 def curves(experiment: Path, results: list[dict], out: Path) -> bool:
@@ -211,14 +233,8 @@ def curves(experiment: Path, results: list[dict], out: Path) -> bool:
             runs.setdefault(r["task"], {}).setdefault(r["algo"], []).append((x, y))
     if not runs:
         return False
-    ncols = 2 if len(runs) == 4 else min(len(runs), 3)
-    nrows = math.ceil(len(runs) / ncols)
-    fig, axes = plt.subplots(
-        nrows, ncols, figsize=(5.5 * ncols, 4 * nrows), squeeze=False, layout="constrained"
-    )
-    for ax in axes.flat[len(runs) :]:
-        ax.set_visible(False)
-    for ax, (task, by_algo) in zip(axes.flat[: len(runs)], runs.items(), strict=True):
+    fig, axes = _panels(plt, len(runs), (5.5, 4))
+    for ax, (task, by_algo) in zip(axes, runs.items(), strict=True):
         for i, (algo, series) in enumerate(by_algo.items()):
             end = min(x[-1] for x, _ in series)  # the mean covers what all seeds reached
             grid = np.linspace(0, end, 100)
@@ -253,19 +269,13 @@ def scores(results: list[dict], out: Path) -> None:
 
     tasks = list(dict.fromkeys(r["task"] for r in results))
     algos = list(dict.fromkeys(r["algo"] for r in results))
-    ncols = 2 if len(tasks) == 4 else min(len(tasks), 3)
-    nrows = math.ceil(len(tasks) / ncols)
-    fig, axes = plt.subplots(
-        nrows, ncols, figsize=(4.5 * ncols, 3.6 * nrows), squeeze=False, layout="constrained"
-    )
-    for ax in axes.flat[len(tasks) :]:
-        ax.set_visible(False)
-    for ax, task in zip(axes.flat[: len(tasks)], tasks, strict=True):
+    fig, axes = _panels(plt, len(tasks), (4.5, 3.6))
+    for ax, task in zip(axes, tasks, strict=True):
         for i, algo in enumerate(algos):
-            runs = [r for r in results if r["task"] == task and r["algo"] == algo]
+            runs = _runs(results, task, algo)
             if not runs:
                 continue
-            returns = np.array([e["return"] for r in runs for e in r["episodes"]])
+            returns = _returns(runs)
             ax.bar(i - 0.1, returns.mean(), 0.5, yerr=returns.std(), color=f"C{i}", capsize=4)
             column = paper_column(runs[0])
             if column and task in PAPER[column]:

@@ -20,7 +20,6 @@ import io
 import json
 import math
 import os
-import signal
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -42,6 +41,7 @@ from prhea.planner import Planner
 from prhea.play import ForwardModelMismatchError
 from prhea.prior import LearnedPrior
 from prhea.sim.mujoco import EnvCopyModel, SimState, make_env, make_forward_model
+from prhea.stopping import handling
 
 CURVE_EVERY_S = 30.0  # redraw curve.png at most this often (and when the run stops)
 
@@ -139,12 +139,8 @@ def _stop_on_signals() -> Iterator[Callable[[], bool]]:
     def handler(signum, frame) -> None:
         flag["stop"] = True
 
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with handling(handler):
         yield lambda: flag["stop"]
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 class Trainer:
