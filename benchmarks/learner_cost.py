@@ -15,9 +15,9 @@ import time
 import jax
 import numpy as np
 
+from prhea import kernel as native_library
 from prhea.learner import JaxLearner, NativeLearner
 from prhea.nets import LearnConfig, init_params
-from prhea.sim import native
 
 
 def main() -> None:
@@ -25,8 +25,8 @@ def main() -> None:
     parser.add_argument("--shapes", nargs="+", default=["11x3", "376x17"])
     parser.add_argument("--repeats", type=int, default=30)
     args = parser.parse_args()
-    kernel = native.load()
-    if kernel is None or kernel.learn is None:
+    kernel = native_library.load()
+    if kernel is None:
         raise SystemExit("learner_cost: the native kernel is not built")
     config = LearnConfig()
     for shape in args.shapes:

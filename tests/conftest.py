@@ -1,8 +1,15 @@
 import numpy as np
 import pytest
 
-from prhea.sim.mujoco import make_env
-from prhea.sim.tasks import PAPER_TASKS
+from prhea import kernel
+from prhea.sim import PAPER_TASKS, make_env, native
+
+needs_kernel = pytest.mark.skipif(
+    native.load() is None,
+    reason="prhea's native kernel is not built"
+    + (f" ({kernel.DISABLE_VARIABLE} is set)" if kernel.disabled() else ""),
+)
+"""For tests of the native kernel itself; the rest of the suite runs on the fallbacks too."""
 
 
 def reachable_env(env_id: str, seed: int, steps: int):

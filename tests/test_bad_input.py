@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from prhea.sim.mujoco import UnsupportedEnvError, make_env, make_forward_model
+from prhea.sim import UnsupportedEnvError, make_env, make_forward_model
 
 
 def run_cli(*args):
@@ -74,12 +74,11 @@ def test_non_mujoco_env_is_rejected_by_the_forward_model():
 
 def test_native_learner_without_the_kernel_is_one_line(monkeypatch, capsys, tmp_path):
     from prhea import cli
-    from prhea.sim import native
 
-    monkeypatch.setattr(native, "load", lambda: None)
+    monkeypatch.setenv("PRHEA_NO_NATIVE", "1")
     run_dir = tmp_path / "run"
     args = ["train", "Hopper-v5", "--learner", "native", "--no-progress", "--out", str(run_dir)]
     assert cli.main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--learner jax" in err[0]
+    assert len(err) == 1 and "--learner jax" in err[0] and "PRHEA_NO_NATIVE" in err[0]
     assert not run_dir.exists()  # refused before the run directory is made

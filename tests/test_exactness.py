@@ -8,15 +8,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from prhea.mlp import GaussianMLPPolicy
 from prhea.nets import LEAK, NumpyNets, init_params
-from prhea.sim.mujoco import (
-    EnvCopyModel,
-    GaussianMLPPolicy,
-    NativeModel,
-    make_env,
-    make_forward_model,
-)
-from tests.conftest import reachable_env
+from prhea.sim import make_env, make_forward_model
+from prhea.sim.envcopy import EnvCopyModel
+from prhea.sim.native import NativeModel
+from tests.conftest import needs_kernel, reachable_env
 
 TOLERANCE = 1e-9
 
@@ -55,7 +52,6 @@ def assert_matches(env, model, actions):
 def test_matches_env_step_from_reachable_states(env_id):
     env = reachable_env(env_id, seed=3, steps=25)
     model = make_forward_model(env, threads=2)
-    assert isinstance(model, NativeModel), "the native kernel was not built"
     space = env.unwrapped.action_space
     rng = np.random.default_rng(0)
     # Unclipped actions: the control cost uses the raw action, MuJoCo clamps the control.
@@ -64,6 +60,12 @@ def test_matches_env_step_from_reachable_states(env_id):
     model.close()
     if env_id not in ("HalfCheetah-v5", "Swimmer-v5"):  # these never terminate
         assert rollout.terminated.any(), "no sequence terminated midway: the test lost its teeth"
+
+
+@needs_kernel
+def test_the_native_kernel_serves_the_paper_tasks(env_id):
+    env = make_env(env_id)
+    assert isinstance(make_forward_model(env, threads=1), NativeModel)
 
 
 def test_matches_right_after_reset(env_id):
@@ -149,13 +151,13 @@ def mlp_policy(model, population, horizon, seed=0, scale=30.0):
     return GaussianMLPPolicy(layers, np.full(model.action_dim, 0.3), noise, LEAK)
 
 
+@needs_kernel
 def test_native_closed_loop_rollouts_are_exact_and_follow_the_policy(env_id):
     """Generation 1 inside the kernel: its actions replay open loop to the same rewards, and
     each is the policy's action for the observation the env would give at that step."""
     env = reachable_env(env_id, seed=3, steps=4)
     model = make_forward_model(env, threads=2)
-    if not isinstance(model, NativeModel):
-        pytest.skip("native kernel not built")
+    assert isinstance(model, NativeModel)
     assert model._runs_policy(mlp_policy(model, 1, 1))  # the task's observation was compiled
     start = model.capture(env.unwrapped.data)
     policy = mlp_policy(model, population=6, horizon=15)

@@ -4,14 +4,12 @@ import jax
 import numpy as np
 import pytest
 
+from prhea import kernel
 from prhea.learner import JaxLearner, NativeLearner, make_learner
 from prhea.nets import LearnConfig, init_params
-from prhea.sim import native
+from tests.conftest import needs_kernel
 
-KERNEL = native.load()
-needs_kernel = pytest.mark.skipif(
-    KERNEL is None or KERNEL.learn is None, reason="native kernel not built"
-)
+KERNEL = kernel.load()
 
 
 def problem(obs_dim: int, action_dim: int, batch: int, updates: int = 50, seed: int = 0):
@@ -92,7 +90,8 @@ def test_asking_for_the_native_learner_without_the_kernel_is_a_clear_error(monke
     from prhea.config import LearnerUnavailableError
 
     params, _ = problem(3, 2, 4)
-    monkeypatch.setattr(native, "load", lambda: None)
+    monkeypatch.delenv(kernel.DISABLE_VARIABLE, raising=False)
+    monkeypatch.setattr(kernel, "load", lambda: None)
     with pytest.raises(LearnerUnavailableError, match="not built"):
         make_learner(params, LearnConfig(), "native")
     assert issubclass(LearnerUnavailableError, ValueError)

@@ -6,7 +6,7 @@ import pytest
 from prhea.config import PlannerConfig
 from prhea.planner import Planner
 from prhea.play import play_episode
-from prhea.sim.mujoco import SimState, make_env, make_forward_model
+from prhea.sim import SimState, make_env, make_forward_model
 
 
 def hopper(threads=2):

@@ -11,7 +11,7 @@ import pytest
 from prhea.config import PlannerConfig
 from prhea.planner import Planner
 from prhea.play import play_episode, replay_return
-from prhea.sim.mujoco import make_env, make_forward_model
+from prhea.sim import make_env, make_forward_model
 
 
 def run_cli(*args):

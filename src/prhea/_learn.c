@@ -264,6 +264,9 @@ static void learn_worker(void *arg, int32_t worker) {
   }
 }
 
+/* The job's size, which the loader compares with its ctypes mirror (prhea/learner.py). */
+int64_t prhea_learn_job_size(void) { return (int64_t)sizeof(prhea_learn_job); }
+
 /* Run the job's updates on up to two of the pool's threads; returns the threads used. */
 int32_t prhea_learn(prhea_pool *p, prhea_learn_job *j) {
   j->nthread = prhea_pool_size(p) >= 2 ? 2 : 1;

@@ -7,6 +7,10 @@
  * first step whose record leaves one of the task's healthy ranges. Sequences are handed out
  * one at a time to the threads of a persistent pool, each with its own mjData.
  *
+ * The library is loaded with ctypes; `import prhea._native` also works (_native_module.c), but
+ * the module is empty. `prhea_abi_version` and the `prhea_*_size` functions let the loader
+ * refuse a build whose structs differ from its ctypes mirrors.
+ *
  * Closed loop (p-RHEA's generation 1): with a policy, the control of each step is computed
  * here from the record of the step before (the start row for the first): the observation is
  * read from record columns through a small program (copy, sin, cos or clip per element), a
@@ -287,6 +291,12 @@ void prhea_pool_execute(prhea_pool *p, prhea_task fn, void *arg) {
     pthread_mutex_unlock(&p->mutex);
   }
 }
+
+int32_t prhea_abi_version(void) { return PRHEA_ABI_VERSION; }
+
+/* The struct sizes, which the loader compares with its ctypes mirrors. */
+int64_t prhea_job_size(void) { return (int64_t)sizeof(prhea_job); }
+int64_t prhea_policy_size(void) { return (int64_t)sizeof(prhea_policy); }
 
 /* Run a rollout job on the pool's threads; returns the thread count. */
 int32_t prhea_pool_run(prhea_pool *p, prhea_job *j) {

@@ -6,6 +6,13 @@
 
 #define MAX_THREADS 256
 
+/* The version of the interface between this library and its ctypes mirrors (prhea/kernel.py,
+ * sim/native.py, learner.py): raise it whenever a struct, a function's arguments or the
+ * meaning of a field changes, so that a library built from older sources is refused. */
+#define PRHEA_ABI_VERSION 2
+
+int32_t prhea_abi_version(void);
+
 /* Hot loops get an AVX2 + FMA clone beside the baseline one where GCC can build and pick one
  * at load time (x86-64 Linux with glibc, whose ifuncs do the picking). */
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__GLIBC__)

@@ -25,7 +25,7 @@ from prhea.checkpoint import load_params
 from prhea.config import PlannerConfig
 from prhea.planner import Planner
 from prhea.prior import LearnedPrior
-from prhea.sim.mujoco import SimState, make_env, make_forward_model
+from prhea.sim import SimState, make_env, make_forward_model
 
 
 @dataclass(frozen=True)

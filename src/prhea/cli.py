@@ -18,7 +18,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from prhea.config import LEARNERS, LearnerUnavailableError, PlannerConfig  # noqa: E402
 from prhea.optim.cmaes import OPTIMIZERS  # noqa: E402
-from prhea.sim.mujoco import BACKENDS, MAX_THREADS, make_env  # noqa: E402
+from prhea.sim.backends import BACKENDS  # noqa: E402
+from prhea.sim.mujoco import MAX_THREADS, make_env  # noqa: E402
 
 
 class UsageError(ValueError):
@@ -397,7 +398,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     from prhea.planner import Planner
     from prhea.play import VideoRecorder, play_episode, save_trajectory
     from prhea.prior import LearnedPrior
-    from prhea.sim.mujoco import make_forward_model
+    from prhea.sim import make_forward_model
 
     if args.generations is None:
         args.generations = 5 if args.algo == "prhea" else 20

@@ -388,7 +388,7 @@ def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
     from prhea.planner import Planner
     from prhea.play import play_episode, save_trajectory
     from prhea.prior import LearnedPrior
-    from prhea.sim.mujoco import make_env, make_forward_model
+    from prhea.sim import make_env, make_forward_model
     from prhea.train import TrainConfig, Trainer
 
     started = time.perf_counter()

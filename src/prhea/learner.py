@@ -21,9 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from prhea import kernel
 from prhea.config import LEARNERS, LearnerUnavailableError
 from prhea.nets import HIDDEN, LEAK, LearnConfig, Params, make_optimizer, train_steps
-from prhea.sim import native
 
 NETWORKS = ("policy", "value")
 # Each network's parameters in the native layout (see _learn.c); log_std only in the policy.
@@ -131,10 +131,13 @@ class NativeLearner(Learner):
     """
 
     def __init__(
-        self, params: Params, config: LearnConfig, kernel: native.Kernel, threads: int = 2
+        self, params: Params, config: LearnConfig, library: kernel.Library, threads: int = 2
     ) -> None:
         super().__init__(params, config)
-        self.kernel = kernel
+        library.check_struct("prhea_learn_job_size", LearnJob)
+        self._learn = library.function(
+            "prhea_learn", [ctypes.c_void_p, ctypes.c_void_p], ctypes.c_int32
+        )
         self.obs_dim, self.action_dim = params["policy/w1"].shape[0], params["policy/b3"].shape[0]
         if params["policy/w2"].shape != (HIDDEN, HIDDEN):
             raise ValueError(f"the native learner needs {HIDDEN}-unit hidden layers")
@@ -154,11 +157,11 @@ class NativeLearner(Learner):
         self._scratch: dict[str, np.ndarray] = {}
         self._losses = np.zeros((0, 2), dtype=np.float32)
         self.load(params, [np.ones(shapes[n], np.float32) for n in self.names])  # optax init
-        pool = kernel.pool_create(max(1, min(2, threads)))
+        pool = library.pool_create(max(1, min(2, threads)))
         if not pool:
             raise RuntimeError("the native kernel could not allocate its thread pool")
         self._pool = pool
-        self._finalizer = weakref.finalize(self, kernel.pool_destroy, pool)
+        self._finalizer = weakref.finalize(self, library.pool_destroy, pool)
         c = config
         self._job = LearnJob(
             obs_dim=self.obs_dim,
@@ -225,7 +228,7 @@ class NativeLearner(Learner):
         job.obs, job.actions = obs.ctypes.data, actions.ctypes.data
         job.returns = returns.ctypes.data
         job.losses = self._losses.ctypes.data
-        self.kernel.learn(self._pool, ctypes.addressof(job))
+        self._learn(self._pool, ctypes.addressof(job))
         policy_loss, value_loss = self._losses[:updates].mean(axis=0, dtype=np.float64)
         return float(policy_loss), float(value_loss)
 
@@ -235,9 +238,8 @@ class NativeLearner(Learner):
 
 
 def native_available() -> bool:
-    """Whether the native learning step is built."""
-    kernel = native.load()
-    return kernel is not None and kernel.learn is not None
+    """Whether the native learning step is built (and not disabled by `PRHEA_NO_NATIVE`)."""
+    return kernel.load() is not None
 
 
 def make_learner(
@@ -247,10 +249,14 @@ def make_learner(
     if backend not in LEARNERS:
         raise ValueError(f"unknown learner {backend!r}; choose from {', '.join(LEARNERS)}")
     if backend in ("auto", "native") and native_available():
-        return NativeLearner(params, config, native.load(), threads)
+        return NativeLearner(params, config, kernel.load(), threads)
     if backend == "native":
+        why = (
+            f"is disabled by {kernel.DISABLE_VARIABLE}"
+            if kernel.disabled()
+            else "is not built (reinstall prhea with a C compiler)"
+        )
         raise LearnerUnavailableError(
-            "the native learner is not built (reinstall prhea with a C compiler); "
-            "use the jax learner (--learner jax)"
+            f"the native learner {why}; use the jax learner (--learner jax)"
         )
     return JaxLearner(params, config)

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from prhea.sim.mujoco import mlp_forward
+from prhea.mlp import mlp_forward
 
 Params = dict[str, jax.Array]
 

@@ -6,8 +6,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from prhea.mlp import GaussianMLPPolicy
 from prhea.nets import LEAK, NumpyNets, Params
-from prhea.sim.mujoco import ForwardModel, GaussianMLPPolicy, Rollout, SimState
+from prhea.sim import ForwardModel, Rollout, SimState
 
 
 class LearnedPrior:

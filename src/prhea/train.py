@@ -40,7 +40,8 @@ from prhea.nets import LearnConfig, init_params
 from prhea.planner import Planner
 from prhea.play import ForwardModelMismatchError
 from prhea.prior import LearnedPrior
-from prhea.sim.mujoco import EnvCopyModel, SimState, make_env, make_forward_model
+from prhea.sim import SimState, make_env, make_forward_model
+from prhea.sim.envcopy import EnvCopyModel
 from prhea.stopping import handling
 
 CURVE_EVERY_S = 30.0  # redraw curve.png at most this often (and when the run stops)

@@ -1,19 +1,17 @@
-"""Forward models: an exact, native, multi-threaded copy of a Gymnasium MuJoCo env.
+"""Forward models: an exact, multi-threaded copy of a Gymnasium MuJoCo env, and their types.
 
 A forward model takes a captured state of the real env and a batch of N action sequences of H
 env steps (each env step is `frame_skip` MuJoCo steps) and returns, per sequence and step, the
 reward the env's `step()` would give, the terminal flag, and observations where asked.
 
-Three backends share one driver loop (`ForwardModel._run`):
-- `NativeModel`: the 8 paper tasks. A C kernel (`prhea/_native.c`) steps whole batches on a
-  persistent thread pool, one MjData per thread, and stops each sequence at its first step
-  outside the task's healthy ranges; rewards are computed vectorised from the recorded
-  fields. Closed-loop rollouts of a `GaussianMLPPolicy` (p-RHEA's generation 1) run in the
-  kernel too: it builds each observation from the recorded fields and evaluates the MLP.
-- `ThreadedModel`: the same tasks where the kernel is not built. Python threads call
-  `mj_step`, which releases the GIL, one MjData each.
-- `EnvCopyModel`: any other Gymnasium `MujocoEnv` (custom XML or class): exact but slower; it
-  calls the env's own `step` on per-thread copies of the env, restored with `mj_copyData`.
+This module holds the data types (`SimState`, `Rollout`), the capture and restore of the real
+env's state, and the driver loop that the three backends share (`ForwardModel._run`). Each
+backend is its own module; `prhea.sim.backends.make_forward_model` picks one:
+- `prhea.sim.native.NativeModel`: the 8 paper tasks in the C kernel (`prhea/_native.c`).
+- `prhea.sim.threaded.ThreadedModel`: the same tasks where the kernel is not built, Python
+  threads calling `mj_step`, which releases the GIL.
+- `prhea.sim.envcopy.EnvCopyModel`: any other Gymnasium `MujocoEnv` (custom XML or class):
+  exact but slower; it calls the env's own `step` on per-thread copies of the env.
 
 MuJoCo 4's `mjSTATE_FULLPHYSICS` no longer holds the constraint solver's warm start
 (`qacc_warmstart`), which changes the solver's result in the last digits; a `SimState` carries
@@ -22,12 +20,8 @@ it beside the full physics state, so rollouts match `env.step` to round-off.
 
 from __future__ import annotations
 
-import copy
-import ctypes
-import itertools
 import os
 import warnings
-import weakref
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -38,8 +32,8 @@ import mujoco
 import numpy as np
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
-from prhea.sim import native
-from prhea.sim.tasks import PAPER_TASKS, Field, Record, Task, native_task
+from prhea.mlp import GaussianMLPPolicy
+from prhea.sim.tasks import PAPER_TASKS, Field, Record, Task
 
 FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
 MAX_THREADS = 256  # the native kernel's limit
@@ -122,37 +116,6 @@ class Rollout:
 
 
 ActionSource = Callable[[int, int, np.ndarray, Record], np.ndarray]
-
-
-@dataclass(frozen=True)
-class GaussianMLPPolicy:
-    """A closed-loop policy that the native kernel evaluates itself (p-RHEA's generation 1).
-
-    Sequence i's action at step t is clip(mu(o_t) + std * noise[i, t], low, high), where o_t
-    is the observation of the state before the step and mu a leaky-ReLU MLP given as
-    `layers` = ((W1, b1), (W2, b2), (W3, b3)), W row-major (inputs, outputs); `noise` holds
-    (N, H, action_dim) standard normal draws.
-    """
-
-    layers: tuple[tuple[np.ndarray, np.ndarray], ...]
-    std: np.ndarray
-    noise: np.ndarray
-    leak: float
-
-    def mean(self, obs: np.ndarray) -> np.ndarray:
-        return mlp_forward(self.layers, obs, self.leak)
-
-
-def mlp_forward(
-    layers: tuple[tuple[np.ndarray, np.ndarray], ...], x: np.ndarray, leak: float
-) -> np.ndarray:
-    """A leaky-ReLU MLP in numpy: `layers` = ((W1, b1), ...), a leaky ReLU after all but the
-    last. `GaussianMLPPolicy`'s Python path and `nets.NumpyNets` both evaluate through it."""
-    for i, (w, b) in enumerate(layers):
-        x = x @ w + b
-        if i < len(layers) - 1:
-            x = np.where(x > 0, x, leak * x)
-    return x
 
 
 class ForwardModel:
@@ -375,418 +338,10 @@ class ForwardModel:
         """Stop the thread pool."""
 
 
-class ThreadedModel(ForwardModel):
-    """Python threads calling `mj_step` (GIL released), for tasks reading derived quantities."""
-
-    def __init__(self, env: gym.Env, task: Task, threads: int | None = None) -> None:
-        super().__init__(env, task, threads)
-        self._datas = [mujoco.MjData(self.model) for _ in range(self.threads)]
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
-        self._fields = self.fields()
-
-    def _empty_record(self, m: int, k: int) -> Record:
-        # Zeros, not garbage: steps after an early stop are never read, but must be finite.
-        probe = self.read_record(self._datas[0])
-        return {key: np.zeros((m, k, *v.shape)) for key, v in probe.items()}
-
-    def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
-        physics, warmstart = states
-        m, k, _ = actions.shape
-        rec = self._empty_record(m, k)
-        new_physics, new_warmstart = np.empty_like(physics), np.empty_like(warmstart)
-        model, fs, rne = self.model, self.frame_skip, self.task.needs_rne_post
-        outputs = [(f, rec[f.name]) for f in self._fields]
-        terminated = self.task.terminated
-
-        # Sequences are handed out one at a time: early stops make their costs uneven.
-        next_sequence = itertools.count().__next__
-
-        def work(worker: int) -> None:
-            d = self._datas[worker]
-            while (i := next_sequence()) < m:
-                mujoco.mj_setState(model, d, physics[i], FULLPHYSICS)
-                d.qacc_warmstart[:] = warmstart[i]
-                for t in range(k):
-                    d.ctrl[:] = actions[i, t]
-                    mujoco.mj_step(model, d, fs)
-                    if rne:
-                        mujoco.mj_rnePostConstraint(model, d)
-                    for field, out in outputs:
-                        out[i, t] = field.read(d)
-                    # Stop a sequence at its first terminal step; `_run` finds the same step.
-                    if terminated({f.name: out[i, t] for f, out in outputs}):
-                        break
-                mujoco.mj_getState(model, d, new_physics[i], FULLPHYSICS)
-                new_warmstart[i] = d.qacc_warmstart
-
-        _run_workers(self._pool, work, self.threads)
-        return (new_physics, new_warmstart), rec
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown()
-
-
-class NativeModel(ForwardModel):
-    """The native kernel (`prhea/_native.c`): whole batches in C threads, no Python per step.
-
-    Each thread owns an MjData; the kernel restores state and warm start, steps, runs
-    `mj_rnePostConstraint` where the task reads `cfrc_ext`, copies the task's fields, and stops
-    a sequence at its first step outside the task's healthy ranges.
-    """
-
-    def __init__(
-        self, env: gym.Env, task: Task, kernel: native.Kernel, threads: int | None
-    ) -> None:
-        super().__init__(env, task, threads)
-        self.kernel = kernel
-        m = self.model
-        self._datas = [mujoco.MjData(m) for _ in range(self.threads)]
-        self._nstate = mujoco.mj_stateSize(m, FULLPHYSICS)
-        fields = self.fields()[1:]  # the kernel reads time with mj_getState
-        views = [[np.asarray(f.read(d)) for f in fields] for d in self._datas]
-        self._layout: list[tuple[str, tuple[int, ...], int, int]] = [("time", (), 0, 1)]
-        column = 1
-        for field, view in zip(fields, views[0], strict=True):
-            self._layout.append((field.name, view.shape, column, view.size))
-            column += view.size
-        self._width = column
-        self._field_len = np.array([v.size for v in views[0]], dtype=np.int64)
-        self._field_ptr = _addresses([native.field_address(v) for row in views for v in row])
-        self._data_ptr = _addresses([d._address for d in self._datas])
-        self._ctrl_ptr = _addresses([native.field_address(d.ctrl) for d in self._datas])
-        self._warm_ptr = _addresses([native.field_address(d.qacc_warmstart) for d in self._datas])
-        self._ranges = self._range_columns()
-        self._obs_program = self._observation_program()
-        self._job_template = self._job()
-        pool = kernel.pool_create(self.threads)
-        if not pool:
-            raise RuntimeError("the native kernel could not allocate its thread pool")
-        self._pool = pool
-        # The pool's threads end with this model, closed or not.
-        self._finalizer = weakref.finalize(self, kernel.pool_destroy, pool)
-
-    def _range_columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The task's healthy ranges as (column, low, high, closed) of record columns."""
-        columns: list[tuple[int, float, float, int]] = []
-        if self.task.terminates:
-            where = {name: (start, size) for name, _, start, size in self._layout}
-            for healthy_range in self.task.ranges:
-                start, size = where[healthy_range.field]
-                for index in np.atleast_1d(np.arange(size)[healthy_range.index]):
-                    columns.append(
-                        (start + int(index), healthy_range.low, healthy_range.high,
-                         int(healthy_range.closed))
-                    )  # fmt: skip
-        col, low, high, closed = zip(*columns, strict=True) if columns else ((), (), (), ())
-        return (
-            np.array(col, dtype=np.int32),
-            np.array(low, dtype=np.float64),
-            np.array(high, dtype=np.float64),
-            np.array(closed, dtype=np.int32),
-        )
-
-    def _record_rows(self, rows: np.ndarray) -> Record:
-        """Record rows (..., width) of the kernel as a record."""
-        lead = rows.shape[:-1]
-        return {
-            name: rows[..., start : start + size].reshape(*lead, *shape)
-            for name, shape, start, size in self._layout
-        }
-
-    def _observation_program(self) -> tuple[np.ndarray, ...] | None:
-        """The task's observation as one operation per element on one record column (copy,
-        sin, cos or clip; see `_native.c`), for closed-loop rollouts in the kernel.
-
-        Found by probing `task.observation` and checked on random rows; None where the
-        observation is not of that form (the rollouts then call the policy from Python).
-        """
-        width, rng = self._width, np.random.default_rng(0)
-
-        def observe(rows: np.ndarray) -> np.ndarray:
-            return self.task.observation(self._record_rows(rows))
-
-        base = rng.uniform(-0.9, 0.9, width)
-        nudged = np.repeat(base[None], width, axis=0)
-        nudged[np.arange(width), np.arange(width)] += 0.37
-        depends = observe(nudged) != observe(base[None])  # (column, obs element)
-        if not np.all(depends.sum(axis=0) == 1):
-            return None
-        column = depends.argmax(axis=0).astype(np.int32)
-        # every element depends on one column only: rows of one value give op(value)
-        probes = np.array([-1e6, -25.0, -3.1, -1.0, -0.3, 0.0, 0.2, 0.9, 2.7, 25.0, 1e6])
-        seen = observe(np.repeat(probes[:, None], width, axis=1))  # (probe, obs element)
-        op = np.full(self.obs_dim, -1, dtype=np.int32)
-        low, high = np.full(self.obs_dim, -np.inf), np.full(self.obs_dim, np.inf)
-        for o in range(self.obs_dim):
-            y = seen[:, o]
-            if np.array_equal(y, probes):
-                op[o] = native.OBS_COPY
-            elif np.array_equal(y, np.sin(probes)):
-                op[o] = native.OBS_SIN
-            elif np.array_equal(y, np.cos(probes)):
-                op[o] = native.OBS_COS
-            elif np.array_equal(y, np.clip(probes, y[0], y[-1])):
-                op[o], low[o], high[o] = native.OBS_CLIP, y[0], y[-1]
-            else:
-                return None
-        rows = rng.uniform(-30.0, 30.0, (64, width))
-        values = rows[:, column]
-        ops = {
-            native.OBS_COPY: values,
-            native.OBS_SIN: np.sin(values),
-            native.OBS_COS: np.cos(values),
-            native.OBS_CLIP: np.clip(values, low, high),
-        }
-        expected = np.select([op == key for key in ops], list(ops.values()))
-        if not np.array_equal(observe(rows), expected):
-            return None
-        return column, op, low, high
-
-    def _runs_policy(self, policy: GaussianMLPPolicy) -> bool:
-        # the kernel writes the policy's actions as the controls
-        fits = self._obs_program is not None and self.model.nu == self.action_dim
-        return fits and len(policy.layers) == 3
-
-    def _job(self) -> native.Job:
-        """The kernel's job with everything that does not change between calls."""
-        kernel, (col, low, high, closed) = self.kernel, self._ranges  # arrays kept by self
-        return native.Job(
-            step=kernel.mj_step,
-            set_state=kernel.mj_set_state,
-            get_state=kernel.mj_get_state,
-            rne_post=kernel.mj_rne_post if self.task.needs_rne_post else None,
-            model=self.model._address,
-            state_spec=FULLPHYSICS.value,
-            nstate=self._nstate,
-            nv=self.model.nv,
-            nu=self.model.nu,
-            frame_skip=self.frame_skip,
-            width=self._width,
-            nfields=len(self._field_len),
-            field_len=self._field_len.ctypes.data,
-            nranges=len(col),
-            range_col=col.ctypes.data,
-            range_lo=low.ctypes.data,
-            range_hi=high.ctypes.data,
-            range_closed=closed.ctypes.data,
-            nthread=self.threads,
-            datas=ctypes.addressof(self._data_ptr),
-            ctrl_ptr=ctypes.addressof(self._ctrl_ptr),
-            warm_ptr=ctypes.addressof(self._warm_ptr),
-            field_ptr=ctypes.addressof(self._field_ptr),
-        )
-
-    def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
-        control = np.ascontiguousarray(actions, dtype=np.float64)
-        return self._kernel_run(states, control, None)
-
-    def _advance_policy(
-        self, states: Any, policy: GaussianMLPPolicy, noise: np.ndarray, last: Record
-    ) -> tuple[Any, Record, np.ndarray]:
-        m, k, _ = noise.shape
-        record_in = np.empty((m, self._width))
-        for name, _, start, size in self._layout:
-            record_in[:, start : start + size] = np.reshape(last[name], (m, size))
-        column, op, low, high = self._obs_program
-        # the arrays the kernel reads are locals: alive until the call has returned
-        weights = {
-            name: np.ascontiguousarray(array, dtype=np.float64)
-            for name, array in zip(
-                ("w1", "b1", "w2", "b2", "w3", "b3"), itertools.chain(*policy.layers), strict=True
-            )
-        }
-        sizes = (self.obs_dim, weights["w1"].shape[-1], weights["w2"].shape[-1], self.action_dim)
-        for i in range(3):
-            w, b = weights[f"w{i + 1}"], weights[f"b{i + 1}"]
-            if w.shape != sizes[i : i + 2] or b.shape != sizes[i + 1 : i + 2]:
-                raise ValueError(
-                    f"the policy's layer {i + 1} has shapes {w.shape} and {b.shape}, expected "
-                    f"{sizes[i : i + 2]} and {sizes[i + 1 : i + 2]}"
-                )
-        hidden1, hidden2 = sizes[1], sizes[2]
-        noise = np.ascontiguousarray(noise, dtype=np.float64)
-        std = np.ascontiguousarray(np.broadcast_to(policy.std, (self.action_dim,)), np.float64)
-        scratch = np.empty(self.threads * (self.obs_dim + hidden1 + hidden2))
-        spec = native.Policy(
-            obs_dim=self.obs_dim,
-            hidden1=hidden1,
-            hidden2=hidden2,
-            action_dim=self.action_dim,
-            obs_column=column.ctypes.data,
-            obs_op=op.ctypes.data,
-            obs_low=low.ctypes.data,
-            obs_high=high.ctypes.data,
-            **{name: array.ctypes.data for name, array in weights.items()},
-            std=std.ctypes.data,
-            low=self.action_low.ctypes.data,
-            high=self.action_high.ctypes.data,
-            leak=policy.leak,
-            noise=noise.ctypes.data,
-            record_in=record_in.ctypes.data,
-            scratch=scratch.ctypes.data,
-        )
-        control = np.zeros((m, k, self.action_dim))
-        new_states, rec = self._kernel_run(states, control, spec)
-        return new_states, rec, control
-
-    def _kernel_run(
-        self, states: Any, control: np.ndarray, policy: native.Policy | None
-    ) -> tuple[Any, Record]:
-        """One kernel call: `control` (m, k, A) is read, or written by `policy`."""
-        physics = np.ascontiguousarray(states[0], dtype=np.float64)
-        warmstart = np.ascontiguousarray(states[1], dtype=np.float64)
-        m, k, _ = control.shape
-        physics_out, warm_out = np.empty_like(physics), np.empty_like(warmstart)
-        # Zeros, not garbage: rows after an early stop are never read, but must be finite.
-        record = np.zeros((m, k, self._width))
-        steps = np.zeros(m, dtype=np.int32)
-        job = self._job_template
-        job.m, job.k = m, k
-        job.physics_in, job.warm_in = physics.ctypes.data, warmstart.ctypes.data
-        job.ctrl, job.record, job.steps = control.ctypes.data, record.ctypes.data, steps.ctypes.data
-        job.physics_out, job.warm_out = physics_out.ctypes.data, warm_out.ctypes.data
-        job.policy = None if policy is None else ctypes.addressof(policy)
-        if self._pool is None:
-            raise RuntimeError("this forward model was closed")
-        self.kernel.pool_run(self._pool, ctypes.byref(job))
-        return (physics_out, warm_out), self._record_rows(record)
-
-    def close(self) -> None:
-        self._finalizer()
-        self._pool = None
-
-
-def _addresses(values: list[int]) -> ctypes.Array:
-    return (ctypes.c_void_p * len(values))(*values)
-
-
-class _GenericTask(Task):
-    """The env's own `step` computes everything; its outputs are the record."""
-
-    def position(self, rec: Record) -> np.ndarray:
-        return np.zeros((*rec["time"].shape, 1))
-
-    def reward(self, rec: Record, before: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        return rec["reward"]
-
-    def terminated(self, rec: Record) -> np.ndarray:
-        return rec["terminated"] > 0.5
-
-    def observation(self, rec: Record) -> np.ndarray:
-        return rec["obs"]
-
-
-class EnvCopyModel(ForwardModel):
-    """Exact path for any `MujocoEnv`: its own `step` on per-thread deep copies of the env."""
-
-    def __init__(self, env: gym.Env, threads: int | None = None) -> None:
-        super().__init__(env, _GenericTask(env.unwrapped), threads)
-        self._envs = [copy.deepcopy(self.env) for _ in range(self.threads)]
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
-
-    def capture(self, data: Any) -> SimState:
-        base = super().capture(data)
-        record = {
-            "time": np.array(data.time),
-            "qpos": np.array(data.qpos),
-            "qvel": np.array(data.qvel),
-            "obs": self._observe(data),
-            "reward": np.array(0.0),
-            "terminated": np.array(0.0),
-        }
-        return SimState(base.physics, base.warmstart, record, copy.copy(data))
-
-    def _observe(self, data: Any) -> np.ndarray:
-        probe = self._envs[0]
-        mujoco.mj_copyData(probe.data, probe.model, data)
-        return np.asarray(probe._get_obs(), dtype=np.float64).ravel()
-
-    def _initial_states(self, start: SimState, n: int) -> Any:
-        snapshots = np.empty(n, dtype=object)
-        for i in range(n):
-            snapshots[i] = start.snapshot
-        return snapshots
-
-    @staticmethod
-    def _take(states: Any, idx: np.ndarray) -> Any:
-        return states[idx]
-
-    @staticmethod
-    def _put(states: Any, idx: np.ndarray, values: Any) -> None:
-        states[idx] = values
-
-    def _advance(self, states: Any, actions: np.ndarray) -> tuple[Any, Record]:
-        m, k, _ = actions.shape
-        rec = {
-            "time": np.empty((m, k)),
-            "qpos": np.empty((m, k, self.model.nq)),
-            "qvel": np.empty((m, k, self.model.nv)),
-            "obs": np.empty((m, k, self.obs_dim)),
-            "reward": np.empty((m, k)),
-            "terminated": np.empty((m, k)),
-        }
-        new_states = np.empty(m, dtype=object)
-
-        next_sequence = itertools.count().__next__
-
-        def work(worker: int) -> None:
-            env = self._envs[worker]
-            while (i := next_sequence()) < m:
-                mujoco.mj_copyData(env.data, env.model, states[i])
-                for t in range(k):
-                    observation, reward, terminated, _, _ = env.step(actions[i, t])
-                    rec["obs"][i, t] = np.asarray(observation).ravel()
-                    rec["reward"][i, t] = reward
-                    rec["terminated"][i, t] = terminated
-                    rec["time"][i, t] = env.data.time
-                    rec["qpos"][i, t] = env.data.qpos
-                    rec["qvel"][i, t] = env.data.qvel
-                new_states[i] = copy.copy(env.data)
-
-        _run_workers(self._pool, work, self.threads)
-        return new_states, rec
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown()
-
-
-def _run_workers(pool: ThreadPoolExecutor | None, work: Callable[[int], None], n: int) -> None:
+def run_workers(pool: ThreadPoolExecutor | None, work: Callable[[int], None], n: int) -> None:
+    """`work(worker)` for workers 0..n-1 on `pool` (on this thread where there is none)."""
     if pool is None:
         work(0)
     else:
         for future in [pool.submit(work, w) for w in range(n)]:
             future.result()
-
-
-BACKENDS = ("auto", "native", "threads", "env-copy")
-
-
-def make_forward_model(
-    env: gym.Env, threads: int | None = None, backend: str = "auto"
-) -> ForwardModel:
-    """The forward model for `env`: by default the fastest exact one.
-
-    `backend` forces one: "native" (the C kernel, for the 8 paper tasks), "threads" (Python
-    threads calling mj_step, the fallback where the kernel is not built) or "env-copy" (any
-    MujocoEnv, through the env's own step).
-    """
-    unwrapped = getattr(env, "unwrapped", env)
-    if not isinstance(unwrapped, MujocoEnv):
-        raise UnsupportedEnvError(f"{type(unwrapped).__name__} has no MuJoCo state; {SUPPORTED}")
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
-    task = native_task(unwrapped)
-    if backend == "env-copy" or task is None:
-        if backend not in ("auto", "env-copy"):
-            raise UnsupportedEnvError(f"backend {backend!r} needs a native task; {SUPPORTED}")
-        return EnvCopyModel(env, threads)
-    kernel = native.load() if backend in ("auto", "native") else None
-    if kernel is not None:
-        return NativeModel(env, task, kernel, threads)
-    if backend == "native":
-        raise UnsupportedEnvError(
-            "the native kernel is not built (reinstall prhea with a C compiler)"
-        )
-    return ThreadedModel(env, task, threads)

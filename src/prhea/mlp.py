@@ -1,0 +1,45 @@
+"""The policy network as plain data, shared by the networks (`prhea.nets`) and the simulator.
+
+`GaussianMLPPolicy` describes one of p-RHEA's closed-loop policies (Section III-B): a
+leaky-ReLU MLP mean, a state-independent std and the noise drawn beforehand. A forward model
+runs it (`ForwardModel.simulate_policy`; the native kernel evaluates it without leaving C),
+and `nets.NumpyNets` builds it from network parameters. It depends on numpy alone, so that
+`nets` and `learner` need nothing from `prhea.sim`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+Layers = tuple[tuple[np.ndarray, np.ndarray], ...]
+
+
+@dataclass(frozen=True)
+class GaussianMLPPolicy:
+    """A closed-loop policy that the native kernel evaluates itself (p-RHEA's generation 1).
+
+    Sequence i's action at step t is clip(mu(o_t) + std * noise[i, t], low, high), where o_t
+    is the observation of the state before the step and mu a leaky-ReLU MLP given as
+    `layers` = ((W1, b1), (W2, b2), (W3, b3)), W row-major (inputs, outputs); `noise` holds
+    (N, H, action_dim) standard normal draws.
+    """
+
+    layers: Layers
+    std: np.ndarray
+    noise: np.ndarray
+    leak: float
+
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        return mlp_forward(self.layers, obs, self.leak)
+
+
+def mlp_forward(layers: Layers, x: np.ndarray, leak: float) -> np.ndarray:
+    """A leaky-ReLU MLP in numpy: `layers` = ((W1, b1), ...), a leaky ReLU after all but the
+    last. `GaussianMLPPolicy`'s Python path and `nets.NumpyNets` both evaluate through it."""
+    for i, (w, b) in enumerate(layers):
+        x = x @ w + b
+        if i < len(layers) - 1:
+            x = np.where(x > 0, x, leak * x)
+    return x

@@ -1,0 +1,48 @@
+"""The forward model for an env: the fastest exact backend that serves it."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+from prhea import kernel as native_library
+from prhea.sim import native
+from prhea.sim.envcopy import EnvCopyModel
+from prhea.sim.mujoco import SUPPORTED, ForwardModel, UnsupportedEnvError
+from prhea.sim.native import NativeModel
+from prhea.sim.tasks import native_task
+from prhea.sim.threaded import ThreadedModel
+
+BACKENDS = ("auto", "native", "threads", "env-copy")
+
+
+def make_forward_model(
+    env: gym.Env, threads: int | None = None, backend: str = "auto"
+) -> ForwardModel:
+    """The forward model for `env`: by default the fastest exact one.
+
+    `backend` forces one: "native" (the C kernel, for the 8 paper tasks), "threads" (Python
+    threads calling mj_step, the fallback where the kernel is not built) or "env-copy" (any
+    MujocoEnv, through the env's own step).
+    """
+    unwrapped = getattr(env, "unwrapped", env)
+    if not isinstance(unwrapped, MujocoEnv):
+        raise UnsupportedEnvError(f"{type(unwrapped).__name__} has no MuJoCo state; {SUPPORTED}")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
+    task = native_task(unwrapped)
+    if backend == "env-copy" or task is None:
+        if backend not in ("auto", "env-copy"):
+            raise UnsupportedEnvError(f"backend {backend!r} needs a native task; {SUPPORTED}")
+        return EnvCopyModel(env, threads)
+    kernel = native.load() if backend in ("auto", "native") else None
+    if kernel is not None:
+        return NativeModel(env, task, kernel, threads)
+    if backend == "native":
+        why = (
+            f"is disabled by {native_library.DISABLE_VARIABLE}"
+            if native_library.disabled()
+            else "is not built (reinstall prhea with a C compiler)"
+        )
+        raise UnsupportedEnvError(f"the native kernel {why}")
+    return ThreadedModel(env, task, threads)
