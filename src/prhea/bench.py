@@ -41,11 +41,13 @@ class BenchResult:
     raw: float
     gym_loop: float
     simulate_share: float
+    optimizer: str = "cmaes"
 
     def as_dict(self) -> dict:
         return {
             "env": self.env_id,
             "algo": self.algo,
+            "optimizer": self.optimizer,
             "threads": self.threads,
             "horizon": self.horizon,
             "population_size": self.population_size,
@@ -119,12 +121,14 @@ def run_bench(
     backend: str = "auto",
     progress: Callable[[], None] | None = None,
     checkpoint: str | None = None,
+    planner_options: dict | None = None,
 ) -> BenchResult:
     """Play `states` steps of a real episode, timing at each state one planning cycle, the
     same number of raw-MuJoCo generations, and one Gymnasium-loop generation.
 
     With `checkpoint`, the planner is p-RHEA with that run's learned prior (generation 1 is
-    closed-loop policy rollouts), and the episode is a p-RHEA episode."""
+    closed-loop policy rollouts), and the episode is a p-RHEA episode. `planner_options` are
+    more `PlannerConfig` fields (the optimiser and its settings, knots)."""
     env = make_env(env_id)
     model = make_forward_model(env, threads, backend)
     rng = np.random.default_rng(seed)
@@ -132,7 +136,7 @@ def run_bench(
     if checkpoint is not None:
         params = load_params(checkpoint, env_id, model.obs_dim, model.action_dim)
         prior = LearnedPrior(params, rng)
-    config = PlannerConfig(horizon=horizon, generations=generations)
+    config = PlannerConfig(horizon=horizon, generations=generations, **(planner_options or {}))
     planner = Planner(model, config, rng, prior)
     raw = RawMujoco(model.model, model.frame_skip, model.threads)
     loop_env = gym.make(env_id)
@@ -193,4 +197,5 @@ def run_bench(
         raw=rate["raw"],
         gym_loop=rate["gym"],
         simulate_share=simulate_seconds / totals["planner"][1],
+        optimizer=config.optimizer,
     )

@@ -16,8 +16,14 @@ import numpy as np
 # Offscreen rendering (videos) needs a GL backend chosen before MuJoCo loads one.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from prhea.config import LEARNERS, LearnerUnavailableError, PlannerConfig  # noqa: E402
-from prhea.optim.cmaes import OPTIMIZERS  # noqa: E402
+from prhea.config import (  # noqa: E402
+    LEARNERS,
+    LearnerUnavailableError,
+    MemoryBoundError,
+    PlannerConfig,
+)
+from prhea.optim import OPTIMIZERS, option_fields  # noqa: E402
+from prhea.optim.controls import INTERPOLATIONS  # noqa: E402
 from prhea.sim.backends import BACKENDS  # noqa: E402
 from prhea.sim.mujoco import MAX_THREADS, make_env  # noqa: E402
 
@@ -95,14 +101,15 @@ def _add_planner_options(parser: argparse.ArgumentParser, generations: int | Non
         "--generations",
         type=_at_least(1),
         default=generations,
-        help="CMA-ES generations NG per planning cycle"
+        help="optimiser generations NG per planning cycle"
         + (" (default 20 for rhea, 5 for prhea)" if generations is None else ""),
     )
     group.add_argument(
         "--population-size",
         type=_at_least(2),
         default=None,
-        help="CMA-ES population NP (default 4 + floor(3 ln D), D = H x action dim)",
+        help="population NP (default 4 + floor(3 ln D), D = H x action dim, for every "
+        "optimiser and parametrisation; iCEM's first generation)",
     )
     group.add_argument(
         "--gamma", type=_probability, default=0.99, help="discount factor of the fitness"
@@ -117,15 +124,65 @@ def _add_planner_options(parser: argparse.ArgumentParser, generations: int | Non
         "--sigma-scale",
         type=_positive_float,
         default=0.3,
-        help="CMA-ES initial step size as a fraction of each action's range",
+        help="initial (CMA-ES, iCEM) or sampling (MPPI, ps) std as a fraction of each "
+        "action's range",
     )
+    _add_optimizer_options(group)
+    _add_threads(group)
+
+
+def _number(kind: type):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {kind.__name__}, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be finite, got {value}")
+        return value
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def _add_optimizer_options(group) -> None:
+    """--optimizer, the control parametrisation, and every optimiser's own settings, from
+    the optimisers' configs (their ranges are checked there)."""
     group.add_argument(
         "--optimizer",
-        choices=sorted(OPTIMIZERS),
+        choices=list(OPTIMIZERS),
         default="cmaes",
-        help="sequence optimiser: prhea's own CMA-ES (fast) or pycma (reference)",
+        help="sequence optimiser: prhea's own CMA-ES (the paper's; fast), pycma (the "
+        "reference CMA-ES), icem (CEM with iCEM's colored noise, elite reuse and decaying "
+        "population), mppi, or ps (MuJoCo MPC's predictive sampling)",
     )
-    _add_threads(group)
+    group.add_argument(
+        "--knots",
+        type=_at_least(1),
+        default=None,
+        help="search K knots per sequence instead of per-step actions (the default)",
+    )
+    group.add_argument(
+        "--interpolation",
+        choices=INTERPOLATIONS,
+        default=None,
+        help="actions between knots: zero (hold), linear or cubic (default: zero)",
+    )
+    for name, (field, owners) in option_fields().items():
+        kind = int if field.type in (int, "int") else float
+        group.add_argument(
+            f"--{name.replace('_', '-')}",
+            type=_number(kind),
+            default=None,
+            help=f"{field.metadata['help']} (default: {field.default}; {', '.join(owners)})",
+        )
+
+
+def _planner_fields(args: argparse.Namespace) -> dict:
+    """The planner's fields given on the command line (the others keep their defaults)."""
+    names = [f.name for f in dataclasses.fields(PlannerConfig)]
+    fields = {name: getattr(args, name) for name in names if hasattr(args, name)}
+    return {k: v for k, v in fields.items() if v is not None or k == "population_size"}
 
 
 def _add_threads(parser) -> None:
@@ -138,8 +195,10 @@ def _add_threads(parser) -> None:
 
 
 def _planner_config(args: argparse.Namespace) -> PlannerConfig:
-    fields = dataclasses.fields(PlannerConfig)
-    return PlannerConfig(**{f.name: getattr(args, f.name) for f in fields})
+    try:
+        return PlannerConfig(**_planner_fields(args))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -383,6 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="forward model: auto (fastest exact), native, threads or env-copy",
     )
+    _add_optimizer_options(bench)
     _add_threads(bench)
     return parser
 
@@ -487,17 +547,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         if args.env_id is None:
             raise UsageError("give ENV_ID, or --resume RUN_DIR")
         make_env(args.env_id).close()  # a clear error for an unknown id, before any output
+        _planner_config(args)  # a clear error for bad planner options
         config = TrainConfig(
             env_id=args.env_id,
             seed=args.seed,
             budget=args.budget or 0,
-            horizon=args.horizon,
-            generations=args.generations,
-            population_size=args.population_size,
-            gamma=args.gamma,
-            reward_scale=args.reward_scale,
-            sigma_scale=args.sigma_scale,
-            optimizer=args.optimizer,
+            **_planner_fields(args),
             buffer_size=args.buffer_size,
             replay_start=min(args.replay_start, args.buffer_size),
             batch_size=args.batch_size,
@@ -585,6 +640,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     if args.generations is None:
         args.generations = 5 if args.checkpoint else 20
+    skip = ("horizon", "generations", "population_size")
+    options = {k: v for k, v in _planner_fields(args).items() if k not in skip}
+    _planner_config(args)  # a clear error for bad planner options
     bar = _progress(args.states, f"bench {args.env_id}", args.json)
     result = run_bench(
         args.env_id,
@@ -596,6 +654,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         backend=args.backend,
         progress=lambda: bar.update(1),
         checkpoint=args.checkpoint,
+        planner_options=options,
     )
     bar.close()
     summary = result.as_dict()
@@ -603,7 +662,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
         return 0
     print(
-        f"{result.env_id} {result.algo}: H={result.horizon} NP={result.population_size} "
+        f"{result.env_id} {result.algo} ({result.optimizer}): H={result.horizon} "
+        f"NP={result.population_size} "
         f"threads={result.threads}, {result.states} states x {result.generations} generations\n"
         f"  planner        {result.planner:10.0f} sim steps/s\n"
         f"  raw MuJoCo     {result.raw:10.0f} sim steps/s\n"
@@ -637,6 +697,7 @@ def main(argv: list[str] | None = None) -> int:
     except (
         UnsupportedEnvError,
         UsageError,
+        MemoryBoundError,
         CheckpointError,
         FileExistsError,
         NoRenderingError,

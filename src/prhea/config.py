@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
-from prhea.optim.cmaes import OPTIMIZERS
+from prhea.optim import OPTIMIZERS, SHARED_OPTIONS, option_fields
+from prhea.optim.controls import INTERPOLATIONS
 
 # How the networks' updates run (`prhea.learner`): the native C step where it is built, or JAX.
 LEARNERS = ("auto", "native", "jax")
@@ -15,11 +18,18 @@ class LearnerUnavailableError(ValueError):
     so that the CLI can catch it without importing JAX)."""
 
 
+class MemoryBoundError(ValueError):
+    """Settings whose planning cycle would not fit in the machine's free memory (raised by
+    `prhea.planner` before any work)."""
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """One RHEA planning cycle (Algorithm 1, lines 1-21).
 
-    The defaults are Table I's RHEA H=20, NG=20; p-RHEA plays with H=20, NG=5.
+    The defaults are Table I's RHEA H=20, NG=20 with CMA-ES over per-step actions; p-RHEA
+    plays with H=20, NG=5. Every field is a plain value, so a flat dict of field names
+    (a grid's algorithm, a run's config.json) builds one: `PlannerConfig(**fields)`.
     """
 
     horizon: int = 20
@@ -33,9 +43,28 @@ class PlannerConfig:
     reward_scale: float = 0.1
     """Rewards are multiplied by this before discounting (the original's 0.1)."""
     sigma_scale: float = 0.3
-    """CMA-ES initial step size, as a fraction of each action's range."""
+    """The search's initial (CMA-ES, iCEM) or sampling (MPPI, predictive sampling) standard
+    deviation, as a fraction of each action's range."""
     optimizer: str = "cmaes"
-    """Action-sequence optimiser: 'cmaes' (prhea's own) or 'pycma'."""
+    """Action-sequence optimiser, a name of `prhea.optim.OPTIMIZERS`: 'cmaes' (prhea's own
+    CMA-ES), 'pycma', 'icem', 'mppi' or 'ps' (predictive sampling)."""
+    knots: int | None = None
+    """Knots per sequence K (1 to H); None searches per-step actions (the paper's)."""
+    interpolation: str = "zero"
+    """Actions between knots: 'zero' (hold), 'linear' or 'cubic'."""
+    temperature: float | None = None
+    """MPPI's temperature; None: its default. The fields below belong to one optimiser
+    each (`prhea.optim`'s configs hold their defaults and meaning)."""
+    elites: int | None = None
+    """iCEM's elite set size K."""
+    noise_beta: float | None = None
+    """iCEM's colored-noise exponent beta."""
+    elite_keep: float | None = None
+    """iCEM's fraction of elites reused."""
+    population_decay: float | None = None
+    """iCEM's population decay factor gamma."""
+    momentum: float | None = None
+    """iCEM's momentum alpha of the mean and std."""
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -52,6 +81,32 @@ class PlannerConfig:
             raise ValueError(
                 f"unknown optimizer {self.optimizer!r}; choose from {', '.join(OPTIMIZERS)}"
             )
+        if self.interpolation not in INTERPOLATIONS:
+            raise ValueError(
+                f"unknown interpolation {self.interpolation!r}; choose from "
+                f"{', '.join(INTERPOLATIONS)}"
+            )
+        if self.knots is None and self.interpolation != "zero":
+            raise ValueError("--interpolation needs --knots")
+        if self.knots is not None and not 1 <= self.knots <= self.horizon:
+            raise ValueError(f"knots must be between 1 and the horizon {self.horizon}")
+        if self.knots is not None and self.interpolation != "zero" and self.knots < 2:
+            raise ValueError(f"{self.interpolation} interpolation needs at least 2 knots")
+        for name, (_, owners) in option_fields().items():
+            if getattr(self, name) is not None and self.optimizer not in owners:
+                raise ValueError(
+                    f"--{name.replace('_', '-')} is an option of {' and '.join(owners)}, "
+                    f"not of {self.optimizer}"
+                )
+        OPTIMIZERS[self.optimizer].Config(**self.optimizer_settings())  # checks the values
+
+    def optimizer_settings(self) -> dict[str, Any]:
+        """The optimiser's config fields that are set here (the rest keep its defaults)."""
+        names = {f.name for f in dataclasses.fields(OPTIMIZERS[self.optimizer].Config)}
+        settings = {name: getattr(self, name) for name in names if name not in SHARED_OPTIONS}
+        settings = {name: value for name, value in settings.items() if value is not None}
+        settings.update({name: getattr(self, name) for name in SHARED_OPTIONS if name in names})
+        return settings
 
 
 # Simulator-step budgets of the paper's training runs (Section IV-B).

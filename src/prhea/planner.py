@@ -1,8 +1,11 @@
 """One RHEA planning cycle (Algorithm 1, lines 1-21), on an exact forward model.
 
-A cycle starts a fresh CMA-ES over the H x action_dim sequence, evaluates NG generations of
-NP sequences on the forward model, and returns the best individual of all generations.
-Individual 0 of generation 1 is the previous cycle's best, shifted by the steps executed.
+A cycle starts the optimiser (`PlannerConfig.optimizer`: a fresh CMA-ES, the paper's, by
+default) over the searched vector (the H x action_dim sequence, or K knots per sequence:
+`prhea.optim.controls`), evaluates NG generations of NP sequences on the forward model, and
+returns the best individual of all generations. Individual 0 of generation 1 is the previous
+cycle's best, shifted by the steps executed, for every optimiser; an optimiser may carry more
+from one cycle to the next (MPPI's and iCEM's shifted mean: `prhea.optim.base`).
 
 p-RHEA (issue #3) plugs in through `Prior`: it replaces generation 1 by closed-loop policy
 rollouts and adds gamma^L V(s_L) to the fitness; the loop itself is the same.
@@ -10,6 +13,7 @@ rollouts and adds gamma^L V(s_L) to the fitness; the loop itself is the same.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -17,9 +21,10 @@ from typing import Protocol
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from prhea.config import PlannerConfig
-from prhea.optim.cmaes import OPTIMIZERS, paper_population_size
-from prhea.sim.mujoco import ForwardModel, Rollout, SimState
+from prhea.config import MemoryBoundError, PlannerConfig
+from prhea.optim import OPTIMIZERS, Carry, Problem, make_optimizer, paper_population_size
+from prhea.optim.controls import Controls
+from prhea.sim import ForwardModel, Rollout, SimState
 
 
 class Prior(Protocol):
@@ -69,67 +74,112 @@ class Planner:
         self.config = config
         self.rng = rng
         self.prior = prior
-        horizon, action_dim = config.horizon, model.action_dim
-        self.dim = horizon * action_dim
-        self.population_size = config.population_size or paper_population_size(self.dim)
-        self.low = np.tile(model.action_low, horizon)
-        self.high = np.tile(model.action_high, horizon)
+        horizon = config.horizon
+        self.controls = Controls(
+            horizon, model.action_low, model.action_high, config.knots, config.interpolation
+        )
+        self.dim = self.controls.dim
+        # NP follows the sequence's H x action_dim whatever the parametrisation, so that
+        # knots search at the same simulator budget as per-step actions.
+        self.population_size = config.population_size or paper_population_size(
+            horizon * model.action_dim
+        )
+        check_memory(config, model, self.dim, self.population_size)
+        self.optimizer = make_optimizer(config.optimizer, **config.optimizer_settings())
+        self.problem = Problem(
+            self.controls.low,
+            self.controls.high,
+            self.population_size,
+            sequence_length=self.controls.knots,
+            generations=config.generations,
+        )
         self.discount = config.gamma ** np.arange(horizon + 1)
         self._warm_start: np.ndarray | None = None
         self._best: np.ndarray | None = None
+        self._carry: Carry = {}
+        self._final = None  # the optimiser's state at the end of the last cycle
         # CMA-ES's small matrix products gain nothing from BLAS threads, whose spinning
         # steals the cores from the simulation threads (measured: Humanoid 0.45 -> 0.69).
         threadpool_limits(1, user_api="blas")
 
     def reset(self) -> None:
-        """Forget the warm start (a new episode)."""
-        self._warm_start = self._best = None
+        """Forget the warm start and the optimiser's carry (a new episode)."""
+        self._warm_start = self._best = self._final = None
+        self._carry = {}
 
     def warm_start(self) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The warm start for the next cycle and the last best sequence (for checkpoints)."""
+        """The warm start for the next cycle and the last best vector (the optimiser's carry
+        is in `state_arrays()`)."""
         return self._warm_start, self._best
 
     def set_warm_start(self, warm_start: np.ndarray | None, best: np.ndarray | None) -> None:
         self._warm_start, self._best = warm_start, best
 
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """What the next cycle starts from, for checkpoints: `warm_start` (the shifted best),
+        `best` (the last best vector) and `carry/NAME` (the optimiser's shifted carry); an
+        empty array stands for none."""
+        arrays = {
+            "warm_start": np.zeros(0) if self._warm_start is None else self._warm_start,
+            "best": np.zeros(0) if self._best is None else self._best,
+        }
+        arrays.update({f"carry/{name}": value for name, value in self._carry.items()})
+        return arrays
+
+    def load_state_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Restore `state_arrays()` (a checkpoint without `carry/` arrays carries nothing)."""
+        warm, best = arrays["warm_start"], arrays["best"]
+        self._warm_start = warm if warm.size else None
+        self._best = best if best.size else None
+        self._carry = {
+            name.removeprefix("carry/"): value
+            for name, value in arrays.items()
+            if name.startswith("carry/")
+        }
+
     def advance(self, steps: int) -> None:
-        """The env executed `steps` actions of the last plan: shift it into the warm start.
+        """The env executed `steps` actions of the last plan: shift it into the warm start,
+        and the optimiser's carry with it (`Controls.shift`).
 
         The freed tail is the middle of the action box, where CMA-ES's mean starts.
         """
         if self._best is None:
             return
-        action_dim = self.model.action_dim
-        shifted = np.tile(
-            (self.model.action_low + self.model.action_high) / 2, (self.config.horizon, 1)
-        )
-        keep = max(0, self.config.horizon - steps)
-        shifted[:keep] = self._best.reshape(self.config.horizon, action_dim)[steps:]
-        self._warm_start = shifted.reshape(-1)
+        self._warm_start = self.controls.shift(self._best, steps)
+        if self._final is not None:
+            carry = self.optimizer.carry(self._final)
+            self._carry = {name: self.controls.shift(v, steps) for name, v in carry.items()}
 
     def plan(self, state: SimState) -> PlanResult:
         """Algorithm 1, lines 1-21: the best sequence of NG generations from `state`."""
         started = time.perf_counter()
-        cfg, model = self.config, self.model
-        optimizer = OPTIMIZERS[cfg.optimizer](
-            self.low, self.high, self.rng, self.population_size, cfg.sigma_scale
-        )
-        shape = (self.population_size, cfg.horizon, model.action_dim)
-        best: tuple[float, int, Rollout, np.ndarray] | None = None
+        cfg, optimizer = self.config, self.optimizer
+        opt_state = optimizer.init(self.problem, self._carry)
+        best: tuple[float, int, Rollout, np.ndarray, np.ndarray] | None = None
         sim_steps, sim_seconds = 0, 0.0
         for generation in range(cfg.generations):
             t0 = time.perf_counter()
-            solutions, rollout = self._population(generation, state, optimizer, shape)
+            if generation == 0 and self.prior is not None:
+                solutions, rollout, steps = self._policy_generation(state)
+                asked = False
+            else:
+                injected = self._warm_start if generation == 0 else None
+                solutions, opt_state = optimizer.ask(opt_state, self.rng, injected)
+                rollout = self.model.simulate(state, self.controls.actions(solutions))
+                steps, asked = rollout.sim_steps, True
             sim_seconds += time.perf_counter() - t0
-            sim_steps += rollout.sim_steps
+            sim_steps += steps
             fitness, final_value = self._fitness(rollout)
-            optimizer.tell(solutions, fitness)
+            opt_state = optimizer.tell(opt_state, solutions, fitness, asked=asked)
             i = int(np.argmax(np.where(np.isnan(fitness), -np.inf, fitness)))
             if best is None or fitness[i] > best[0]:
-                best = (float(fitness[i]), i, rollout, final_value)
+                # per step, the simulated actions (zero after a terminal step) are the best
+                vector = rollout.actions[i].reshape(-1) if self.controls.per_step else solutions[i]
+                best = (float(fitness[i]), i, rollout, final_value, vector)
         assert best is not None
-        fitness_best, i, rollout, final_value = best
-        self._best = rollout.actions[i].reshape(-1).copy()
+        fitness_best, i, rollout, final_value, vector = best
+        self._best = vector.copy()
+        self._final = opt_state
         length = int(rollout.lengths[i])
         return PlanResult(
             actions=rollout.actions[i].copy(),
@@ -143,22 +193,37 @@ class Planner:
             wall_seconds=time.perf_counter() - started,
         )
 
-    def _population(
-        self, generation: int, state: SimState, optimizer, shape: tuple[int, int, int]
-    ) -> tuple[np.ndarray, Rollout]:
-        """Generation g's solutions (NP, D) and their rollouts (Algorithm 1, lines 3-8)."""
-        if generation == 0 and self.prior is not None:
-            # Individual 0 is the shifted previous best, the rest are policy rollouts; CMA-ES
-            # is told them as if it had sampled them.
-            warm = self._warm_start is not None
-            rollout = self.prior.first_generation(self.model, state, shape[0] - warm, shape[1])
-            if warm:
-                best = self.model.simulate(state, self._warm_start.reshape(1, *shape[1:]))
-                rollout = _concatenate(best, rollout)
-            return rollout.actions.reshape(shape[0], -1), rollout
-        injected = self._warm_start if generation == 0 else None
-        solutions = optimizer.ask(injected)
-        return solutions, self.model.simulate(state, solutions.reshape(shape))
+    def _policy_generation(self, state: SimState) -> tuple[np.ndarray, Rollout, int]:
+        """p-RHEA's generation 1 (Algorithm 1, line 4): its solutions (NP, D), their rollouts
+        and the simulator steps spent. The optimiser is told them with `tell(..., asked=False)`.
+
+        Individual 0 is the shifted previous best (where there is one), the rest are
+        closed-loop policy rollouts. Per step, the rollouts' actions are the solutions. With
+        knots, each rollout's actions over its L steps are fitted by least squares
+        (`Controls.fit`) and the fitted sequence is simulated open loop, so that what the
+        optimiser is told is what was simulated; the policy rollouts then only supply the
+        actions to fit (they are not candidates themselves), and their steps are spent on
+        top of the fitted sequences'.
+        """
+        warm = self._warm_start is not None
+        policy = self.prior.first_generation(
+            self.model, state, self.population_size - warm, self.config.horizon
+        )
+        steps = policy.sim_steps
+        if self.controls.per_step:
+            rollout = policy
+        else:
+            fitted = self.controls.fit(policy.actions, policy.lengths)
+            rollout = self.model.simulate(state, self.controls.actions(fitted))
+            steps += rollout.sim_steps
+        if warm:
+            best = self.model.simulate(state, self.controls.actions(self._warm_start[None]))
+            rollout = _concatenate(best, rollout)
+            steps += best.sim_steps
+        if self.controls.per_step:
+            return rollout.actions.reshape(self.population_size, -1), rollout, steps
+        vectors = np.concatenate((self._warm_start[None], fitted)) if warm else fitted
+        return vectors, rollout, steps
 
     def _fitness(self, rollout: Rollout) -> tuple[np.ndarray, np.ndarray]:
         """R_0 of each individual (Algorithm 1, lines 16-19) and its bootstrap term R_L."""
@@ -188,3 +253,40 @@ def _concatenate(first: Rollout, second: Rollout) -> Rollout:
     return Rollout(
         **{name: np.concatenate((getattr(first, name), getattr(second, name))) for name in fields}
     )
+
+
+def available_memory() -> int:
+    """Bytes of physical memory free now (`os.sysconf`)."""
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def memory_needed(
+    config: PlannerConfig, model: ForwardModel, dim: int, population_size: int
+) -> dict[str, int]:
+    """Upper estimates of the bytes a planning cycle holds at once: the optimiser's state and
+    update (CMA-ES: several D x D matrices) and the rollout buffers of one generation (NP x H
+    steps, each with the task's recorded fields, the action, the reward, the observation and
+    the per-step flags of `ForwardModel._run`)."""
+    record = sum(int(np.size(v)) for v in model.read_record(model.env.data).values())
+    per_step = 2 * record + 2 * model.action_dim + model.obs_dim + 16
+    return {
+        "optimizer": OPTIMIZERS[config.optimizer].memory_bytes(dim, population_size),
+        "rollouts": 8 * population_size * config.horizon * per_step,
+    }
+
+
+def check_memory(
+    config: PlannerConfig, model: ForwardModel, dim: int, population_size: int
+) -> None:
+    """Refuse, before any work, settings whose cycle would not fit in the free memory."""
+    needed = memory_needed(config, model, dim, population_size)
+    free = available_memory()
+    if sum(needed.values()) > free:
+        gb = {k: v / 2**30 for k, v in needed.items()}
+        raise MemoryBoundError(
+            f"H={config.horizon}, NP={population_size} with {config.optimizer} needs about "
+            f"{sum(gb.values()):.1f} GiB ({config.optimizer} state for D={dim}: "
+            f"{gb['optimizer']:.1f} GiB, rollout buffers: {gb['rollouts']:.1f} GiB), more "
+            f"than the {free / 2**30:.1f} GiB free; lower --horizon, --population-size or "
+            "use --knots"
+        )

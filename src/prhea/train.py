@@ -62,28 +62,42 @@ PROGRESS_COLUMNS = (
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Everything that determines a training run (Table IV defaults)."""
+    """Everything that determines a training run (Table IV defaults).
+
+    It is flat, so that a run's config.json is one flat object (old runs' files load: a
+    field they lack takes its default), and built from the planner's and the learner's
+    configs: their fields appear here under the same names, with their defaults (except
+    NG = 5, p-RHEA's), and `planner_config()` / `learn_config()` take them back out.
+    """
 
     env_id: str
     seed: int = 0
     budget: int = 0
     """Simulator steps spent planning; 0 means the paper's (10M, or 50M for Ant,
     HalfCheetah, Humanoid and Swimmer)."""
-    horizon: int = 20
+    horizon: int = PlannerConfig.horizon
     generations: int = 5
-    population_size: int | None = None
-    gamma: float = 0.99
-    reward_scale: float = 0.1
-    sigma_scale: float = 0.3
-    optimizer: str = "cmaes"
+    population_size: int | None = PlannerConfig.population_size
+    gamma: float = PlannerConfig.gamma
+    reward_scale: float = PlannerConfig.reward_scale
+    sigma_scale: float = PlannerConfig.sigma_scale
+    optimizer: str = PlannerConfig.optimizer
+    knots: int | None = PlannerConfig.knots
+    interpolation: str = PlannerConfig.interpolation
+    temperature: float | None = PlannerConfig.temperature
+    elites: int | None = PlannerConfig.elites
+    noise_beta: float | None = PlannerConfig.noise_beta
+    elite_keep: float | None = PlannerConfig.elite_keep
+    population_decay: float | None = PlannerConfig.population_decay
+    momentum: float | None = PlannerConfig.momentum
     buffer_size: int = 20_000
     replay_start: int = 5_000
-    batch_size: int = 32
-    updates_per_cycle: int = 50
-    learning_rate: float = 3e-3
-    rms_decay: float = 0.99
-    rms_eps: float = 1e-5
-    max_grad_norm: float = 0.5
+    batch_size: int = LearnConfig.batch_size
+    updates_per_cycle: int = LearnConfig.updates_per_cycle
+    learning_rate: float = LearnConfig.learning_rate
+    rms_decay: float = LearnConfig.rms_decay
+    rms_eps: float = LearnConfig.rms_eps
+    max_grad_norm: float = LearnConfig.max_grad_norm
     max_episode_steps: int = 1000
     checkpoint_every_cycles: int = 500
     checkpoint_every_minutes: float = 5.0
@@ -399,9 +413,7 @@ class Trainer:
         leaves = self.learner.mean_squares()
         arrays.update({f"opt/{i:03d}": leaf for i, leaf in enumerate(leaves)})
         arrays.update(self.buffer.state())
-        warm, best = self.planner.warm_start()
-        arrays["planner/warm_start"] = np.zeros(0) if warm is None else warm
-        arrays["planner/best"] = np.zeros(0) if best is None else best
+        arrays.update({f"planner/{k}": v for k, v in self.planner.state_arrays().items()})
         arrays["env/physics"] = state.physics
         arrays["env/warmstart"] = state.warmstart
         arrays.update({f"env/record/{k}": np.asarray(v) for k, v in state.record.items()})
@@ -442,8 +454,8 @@ class Trainer:
             self.batch_rng.bit_generator.state = checkpoint.restore_rng(
                 rngs["batch"]
             ).bit_generator.state
-            warm, best = arrays["planner/warm_start"], arrays["planner/best"]
-            self.planner.set_warm_start(warm if warm.size else None, best if best.size else None)
+            planner = {k[8:]: v for k, v in arrays.items() if k.startswith("planner/")}
+            self.planner.load_state_arrays(planner)
             record = {
                 k.removeprefix("env/record/"): v
                 for k, v in arrays.items()

@@ -1,9 +1,10 @@
-"""CMA-ES behind a small ask/tell interface, with the paper's settings.
+"""CMA-ES with the paper's settings, behind `prhea.optim.base.Optimizer`.
 
-A fresh optimiser is made every planning cycle (NOTES.md): mean at the middle of the action
-box, step size sigma0 = 0.3 x (upper - lower), identity covariance, NP = 4 + floor(3 ln D),
-mu = floor(NP / 2) parents with the usual log weights. Every sample is clipped to the bounds,
-and the clipped vector is what the optimiser is told. Fitness is *maximised*.
+A fresh CMA-ES starts every planning cycle (the paper's, Algorithm 1 line 2), so it carries
+nothing between cycles: mean at the middle of the action box, step size sigma0 =
+`sigma_scale` x (upper - lower) (0.3 in the paper), identity covariance, NP = 4 + floor(3 ln
+D), mu = floor(NP / 2) parents with the usual log weights. Every sample is clipped to the
+bounds, and the clipped vector is what the optimiser is told. Fitness is *maximised*.
 
 `CMAES` is prhea's own (mu/mu_w, lambda)-CMA-ES (Hansen's tutorial, arXiv:1604.00772, with
 its default constants), written for a planner's budget: one generation of D = 60 costs about
@@ -12,171 +13,230 @@ its default constants), written for a planner's budget: one generation of D = 60
 evolution path with A^-1, on the lazy schedule of the tutorial. `PyCMA` wraps pycma, by
 CMA-ES's author, behind the same interface, as the reference to compare against.
 
-Both draw every random number from the `np.random.Generator` they are given.
+Both draw every random number from the `np.random.Generator` given to `ask`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Protocol
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.linalg.lapack
 
+from prhea.optim.base import (
+    Box,
+    Carry,
+    Problem,
+    order,
+    paper_population_size,
+    positive,
+    with_injected,
+)
 
-def paper_population_size(dim: int) -> int:
-    """NP = 4 + floor(3 ln D), the paper's and CMA-ES's default."""
-    return 4 + int(math.floor(3 * math.log(dim)))
+__all__ = ["CMAES", "CMAESConfig", "PyCMA", "paper_population_size"]
 
 
-class Optimizer(Protocol):
-    """One CMA-ES run: ask for a population, tell its fitness (to maximise)."""
+@dataclass(frozen=True)
+class CMAESConfig:
+    """CMA-ES's one setting (its other constants are the tutorial's defaults)."""
 
+    sigma_scale: float = field(
+        default=0.3, metadata={"help": "initial step size, a fraction of each action's range"}
+    )
+
+    def __post_init__(self) -> None:
+        positive("sigma scale", self.sigma_scale)
+
+
+@dataclass(frozen=True)
+class _Constants:
+    """CMA-ES's constants for one (D, NP): the tutorial's defaults."""
+
+    dim: int
     population_size: int
+    mu: int
+    weights: np.ndarray
+    mueff: float
+    cc: float
+    cs: float
+    c1: float
+    cmu: float
+    damps: float
+    chi_n: float
+    decompose_every: int
 
-    def ask(self, injected: np.ndarray | None = None) -> np.ndarray:
-        """(NP, D) candidates within the bounds; the first rows are `injected`, verbatim."""
-        ...
+    @classmethod
+    def of(cls, n: int, lam: int) -> _Constants:
+        mu = lam // 2
+        weights = math.log((lam + 1) / 2) - np.log(np.arange(1, mu + 1))
+        weights = weights / weights.sum()
+        mueff = 1.0 / np.sum(weights**2)
+        c1 = 2 / ((n + 1.3) ** 2 + mueff)
+        cmu = min(1 - c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff))
+        cs = (mueff + 2) / (n + mueff + 5)
+        return cls(
+            dim=n,
+            population_size=lam,
+            mu=mu,
+            weights=weights,
+            mueff=mueff,
+            cc=(4 + mueff / n) / (n + 4 + 2 * mueff / n),
+            cs=cs,
+            c1=c1,
+            cmu=cmu,
+            damps=1 + 2 * max(0.0, math.sqrt((mueff - 1) / (n + 1)) - 1) + cs,
+            chi_n=math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n**2)),
+            decompose_every=max(1, int(1 / (c1 + cmu) / n / 10)),
+        )
 
-    def tell(self, solutions: np.ndarray, fitness: np.ndarray) -> None:
-        """Update from the told `solutions` (NP, D) and their fitness (higher is better)."""
-        ...
 
+@dataclass(frozen=True)
+class CMAESState:
+    """One CMA-ES run in the unit box: distribution, evolution paths, and C's factor A
+    (lower triangular, C = A A^T at the last decomposition) with its inverse."""
 
-class _Box:
-    """The affine map between the action box and [-1, 1]^D, in which CMA-ES runs."""
-
-    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
-        low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
-        if low.shape != high.shape or low.ndim != 1 or not np.all(high > low):
-            raise ValueError("bounds must be 1-d arrays with high > low")
-        self.low, self.high = low, high
-        self.center, self.half = (high + low) / 2, (high - low) / 2
-
-    def to_unit(self, x: np.ndarray) -> np.ndarray:
-        return (x - self.center) / self.half
-
-    def from_unit(self, y: np.ndarray) -> np.ndarray:
-        return np.clip(self.center + self.half * y, self.low, self.high)
-
-
-def _order(fitness: np.ndarray) -> np.ndarray:
-    """Indices from best to worst; NaN counts as the worst fitness."""
-    fitness = np.where(np.isnan(fitness), -np.inf, fitness)
-    return np.argsort(-fitness, kind="stable")
+    box: Box
+    constants: _Constants
+    mean: np.ndarray
+    sigma: float
+    pc: np.ndarray
+    ps: np.ndarray
+    cov: np.ndarray
+    factor: np.ndarray
+    factor_inv: np.ndarray
+    generation: int = 0
 
 
 class CMAES:
-    """prhea's (mu/mu_w, lambda)-CMA-ES with rank-one and rank-mu updates.
+    """prhea's (mu/mu_w, lambda)-CMA-ES with rank-one and rank-mu updates."""
 
-    `low`/`high` are the bounds of each coordinate (D,); `sigma_scale` x (high - low) is the
-    initial step size of each coordinate.
-    """
+    name = "cmaes"
+    Config = CMAESConfig
 
-    def __init__(
-        self,
-        low: np.ndarray,
-        high: np.ndarray,
-        rng: np.random.Generator,
-        population_size: int | None = None,
-        sigma_scale: float = 0.3,
-    ) -> None:
-        self.box = _Box(low, high)
-        self.rng = rng
-        n = self.dim = self.box.low.size
-        lam = self.population_size = population_size or paper_population_size(n)
-        if lam < 2:
-            raise ValueError(f"population size must be >= 2, got {lam}")
-        mu = self.mu = lam // 2
-        weights = math.log((lam + 1) / 2) - np.log(np.arange(1, mu + 1))
-        self.weights = weights / weights.sum()
-        mueff = self.mueff = 1.0 / np.sum(self.weights**2)
-        self.cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
-        self.cs = (mueff + 2) / (n + mueff + 5)
-        self.c1 = 2 / ((n + 1.3) ** 2 + mueff)
-        self.cmu = min(1 - self.c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff))
-        self.damps = 1 + 2 * max(0.0, math.sqrt((mueff - 1) / (n + 1)) - 1) + self.cs
-        self.chi_n = math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n**2))
-        self.decompose_every = max(1, int(1 / (self.c1 + self.cmu) / n / 10))
+    def __init__(self, config: CMAESConfig | None = None) -> None:
+        self.config = config or CMAESConfig()
 
-        self.mean = np.zeros(n)
-        self.sigma = 2 * sigma_scale  # (high - low) is 2 in unit coordinates
-        self.pc = np.zeros(n)
-        self.ps = np.zeros(n)
-        self.cov = np.eye(n)
-        self.factor = np.eye(n)  # A, lower triangular, C = A A^T at the last decomposition
-        self.factor_inv = np.eye(n)
-        self.generation = 0
-
-    def ask(self, injected: np.ndarray | None = None) -> np.ndarray:
-        z = self.rng.standard_normal((self.population_size, self.dim))
-        x = self.box.from_unit(self.mean + self.sigma * z @ self.factor.T)
-        if injected is not None:
-            injected = np.atleast_2d(np.asarray(injected, dtype=np.float64))
-            x[: len(injected)] = injected
-        return x
-
-    def tell(self, solutions: np.ndarray, fitness: np.ndarray) -> None:
-        y = self.box.to_unit(np.asarray(solutions, dtype=np.float64))
-        elite = y[_order(np.asarray(fitness, dtype=np.float64))[: self.mu]]
-        steps = (elite - self.mean) / self.sigma
-        step = self.weights @ steps
-        self.mean = self.weights @ elite
-
-        cs, cc, c1, cmu = self.cs, self.cc, self.c1, self.cmu
-        self.ps = (1 - cs) * self.ps + math.sqrt(cs * (2 - cs) * self.mueff) * (
-            self.factor_inv @ step
+    def init(self, problem: Problem, carry: Carry | None = None) -> CMAESState:
+        n = problem.dim
+        return CMAESState(
+            box=Box(problem),
+            constants=_Constants.of(n, problem.population_size),
+            mean=np.zeros(n),
+            sigma=2 * self.config.sigma_scale,  # (high - low) is 2 in unit coordinates
+            pc=np.zeros(n),
+            ps=np.zeros(n),
+            cov=np.eye(n),
+            factor=np.eye(n),
+            factor_inv=np.eye(n),
         )
-        ps_norm = float(np.linalg.norm(self.ps))
-        decay = math.sqrt(1 - (1 - cs) ** (2 * (self.generation + 1)))
-        hsig = ps_norm / decay / self.chi_n < 1.4 + 2 / (self.dim + 1)
-        self.pc = (1 - cc) * self.pc + hsig * math.sqrt(cc * (2 - cc) * self.mueff) * step
-        rank_mu = (steps * self.weights[:, None]).T @ steps
-        keep = 1 - c1 - cmu + (1 - hsig) * c1 * cc * (2 - cc)
-        self.cov = keep * self.cov + c1 * np.outer(self.pc, self.pc) + cmu * rank_mu
-        self.sigma *= math.exp((cs / self.damps) * (ps_norm / self.chi_n - 1))
-        self.generation += 1
-        if self.generation % self.decompose_every == 0:
-            self._decompose()
 
-    def _decompose(self) -> None:
-        self.cov = (self.cov + self.cov.T) / 2
-        try:
-            factor = np.linalg.cholesky(self.cov)
-        except np.linalg.LinAlgError:
-            return  # keep the last factor; C is numerically degenerate
-        inverse, info = scipy.linalg.lapack.dtrtri(factor, lower=1)
-        if info != 0:
-            return
-        self.factor, self.factor_inv = factor, inverse
+    def ask(
+        self, state: CMAESState, rng: np.random.Generator, injected: np.ndarray | None = None
+    ) -> tuple[np.ndarray, CMAESState]:
+        z = rng.standard_normal((state.constants.population_size, state.constants.dim))
+        x = state.box.from_unit(state.mean + state.sigma * z @ state.factor.T)
+        return with_injected(x, injected), state
+
+    def tell(
+        self, state: CMAESState, solutions: np.ndarray, fitness: np.ndarray, asked: bool = True
+    ) -> CMAESState:
+        """The update uses the told solutions themselves, so unasked ones need nothing else."""
+        k = state.constants
+        y = state.box.to_unit(np.asarray(solutions, dtype=np.float64))
+        elite = y[order(np.asarray(fitness, dtype=np.float64))[: k.mu]]
+        steps = (elite - state.mean) / state.sigma
+        step = k.weights @ steps
+        mean = k.weights @ elite
+
+        cs, cc, c1, cmu = k.cs, k.cc, k.c1, k.cmu
+        ps = (1 - cs) * state.ps + math.sqrt(cs * (2 - cs) * k.mueff) * (state.factor_inv @ step)
+        ps_norm = float(np.linalg.norm(ps))
+        decay = math.sqrt(1 - (1 - cs) ** (2 * (state.generation + 1)))
+        hsig = ps_norm / decay / k.chi_n < 1.4 + 2 / (k.dim + 1)
+        pc = (1 - cc) * state.pc + hsig * math.sqrt(cc * (2 - cc) * k.mueff) * step
+        rank_mu = (steps * k.weights[:, None]).T @ steps
+        keep = 1 - c1 - cmu + (1 - hsig) * c1 * cc * (2 - cc)
+        cov = keep * state.cov + c1 * np.outer(pc, pc) + cmu * rank_mu
+        sigma = state.sigma * math.exp((cs / k.damps) * (ps_norm / k.chi_n - 1))
+        generation = state.generation + 1
+        factor, factor_inv = state.factor, state.factor_inv
+        if generation % k.decompose_every == 0:
+            cov, factor, factor_inv = _decompose(cov, factor, factor_inv)
+        return dataclasses.replace(
+            state,
+            mean=mean,
+            sigma=sigma,
+            pc=pc,
+            ps=ps,
+            cov=cov,
+            factor=factor,
+            factor_inv=factor_inv,
+            generation=generation,
+        )
+
+    def carry(self, state: CMAESState) -> Carry:
+        return {}  # a fresh CMA-ES every cycle (the paper's)
+
+    @staticmethod
+    def memory_bytes(dim: int, population_size: int) -> int:
+        # C, A, A^-1, and the update's rank-one, rank-mu and sum temporaries: 8 D x D.
+        return 8 * (8 * dim * dim + 4 * population_size * dim)
+
+
+def _decompose(
+    cov: np.ndarray, factor: np.ndarray, factor_inv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """C symmetrised, and its Cholesky factor A with A^-1; the last ones where C is
+    numerically degenerate."""
+    cov = (cov + cov.T) / 2
+    try:
+        new_factor = np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        return cov, factor, factor_inv
+    inverse, info = scipy.linalg.lapack.dtrtri(new_factor, lower=1)
+    if info != 0:
+        return cov, factor, factor_inv
+    return cov, new_factor, inverse
+
+
+@dataclass
+class PyCMAState:
+    """pycma's `CMAEvolutionStrategy`, which is mutable: a told state replaces the old one,
+    which must not be used again."""
+
+    box: Box
+    es: Any
+    rng_slot: list
 
 
 class PyCMA:
     """pycma's `CMAEvolutionStrategy` behind the same interface (the reference optimiser).
 
-    pycma's constructor re-seeds NumPy's global generator when given a seed (NOTES.md), so it
-    gets `seed=nan` and a `randn` that draws from our generator; bounds are applied by
-    clipping here, as its `bounds` option would ignore changes made to asked vectors.
+    pycma's constructor re-seeds NumPy's global generator when given a seed, so it gets
+    `seed=nan` and a `randn` that draws from the generator given to `ask`; bounds are applied
+    by clipping here, as its `bounds` option would ignore changes made to asked vectors.
+    Solutions told with `asked=False` are injected and asked for, which is the order pycma
+    accepts them in.
     """
 
-    def __init__(
-        self,
-        low: np.ndarray,
-        high: np.ndarray,
-        rng: np.random.Generator,
-        population_size: int | None = None,
-        sigma_scale: float = 0.3,
-    ) -> None:
+    name = "pycma"
+    Config = CMAESConfig
+
+    def __init__(self, config: CMAESConfig | None = None) -> None:
+        self.config = config or CMAESConfig()
+
+    def init(self, problem: Problem, carry: Carry | None = None) -> PyCMAState:
         import cma
 
-        self.box = _Box(low, high)
-        n = self.box.low.size
-        self.population_size = population_size or paper_population_size(n)
+        rng_slot: list = [None]
         options = {
-            "popsize": self.population_size,
-            "CMA_mu": self.population_size // 2,
+            "popsize": problem.population_size,
+            "CMA_mu": problem.population_size // 2,
             "seed": np.nan,
-            "randn": lambda *shape: rng.standard_normal(shape),
+            "randn": lambda *shape: rng_slot[0].standard_normal(shape),
             # plain CSA step-size control and no mirrored samples, as in the paper's CMA-ES
             # (pycma picks TPA and mirrors for large D; mirrors do not survive clipping)
             "CMA_mirrors": 0,
@@ -185,22 +245,40 @@ class PyCMA:
             "verb_log": 0,
             "verb_disp": 0,
         }
-        self.es = cma.CMAEvolutionStrategy(np.zeros(n), 2 * sigma_scale, options)
+        es = cma.CMAEvolutionStrategy(np.zeros(problem.dim), 2 * self.config.sigma_scale, options)
+        return PyCMAState(Box(problem), es, rng_slot)
 
-    def ask(self, injected: np.ndarray | None = None) -> np.ndarray:
+    def ask(
+        self, state: PyCMAState, rng: np.random.Generator, injected: np.ndarray | None = None
+    ) -> tuple[np.ndarray, PyCMAState]:
+        state.rng_slot[0] = rng
         if injected is not None:
             injected = np.atleast_2d(np.asarray(injected, dtype=np.float64))
-            self.es.inject(list(self.box.to_unit(injected)), force=True)
-        x = self.box.from_unit(np.array(self.es.ask()))
-        if injected is not None:
-            x[: len(injected)] = injected  # undo the unit map's round-off
-        return x
+            state.es.inject(list(state.box.to_unit(injected)), force=True)
+        x = state.box.from_unit(np.array(state.es.ask()))
+        return with_injected(x, injected), state  # verbatim: undo the unit map's round-off
 
-    def tell(self, solutions: np.ndarray, fitness: np.ndarray) -> None:
+    def tell(
+        self, state: PyCMAState, solutions: np.ndarray, fitness: np.ndarray, asked: bool = True
+    ) -> PyCMAState:
+        solutions = np.asarray(solutions, dtype=np.float64)
+        if not asked:
+            # pycma takes one tell per ask: start its iteration by asking for the told
+            # solutions (injected, so they are its population). Its ask draws no numbers that
+            # matter then; they come from a generator of their own so that ours stays as is.
+            state.rng_slot[0] = np.random.default_rng(0)
+            state.es.inject(list(state.box.to_unit(solutions)), force=True)
+            state.es.ask()
         fitness = np.where(np.isnan(fitness), -np.inf, np.asarray(fitness, dtype=np.float64))
         # pycma minimises and dislikes infinities: map -inf to a very bad finite value.
         cost = np.where(np.isfinite(fitness), -fitness, 1e300)
-        self.es.tell(list(self.box.to_unit(np.asarray(solutions))), list(cost))
+        state.es.tell(list(state.box.to_unit(solutions)), list(cost))
+        return state
 
+    def carry(self, state: PyCMAState) -> Carry:
+        return {}
 
-OPTIMIZERS = {"cmaes": CMAES, "pycma": PyCMA}
+    @staticmethod
+    def memory_bytes(dim: int, population_size: int) -> int:
+        # pycma keeps C, its eigenbasis B and several D x D products during an update.
+        return 8 * (10 * dim * dim + 8 * population_size * dim)
