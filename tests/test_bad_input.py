@@ -30,6 +30,16 @@ def run_cli(*args):
         (["play", "Hopper-v5", "--sigma-scale", "inf"], "--sigma-scale"),
         (["play", "Hopper-v5", "--threads", "100000"], "--threads"),
         (["play", "Hopper-v5", "--video", "/proc/no/such/dir/v.mp4"], "/proc/no"),
+        # refused before the episode is played: an extension the recorder does not write
+        (["play", "Hopper-v5", "--max-steps", "1", "--video", "x.avi"], "--video"),
+        # seeds are int64 (JAX keys, saved trajectories): refused before any work
+        (["play", "Hopper-v5", "--max-steps", "1", "--seed", str(2**63)], "--seed"),
+        (
+            ["play", "Hopper-v5", "--max-steps", "1", "--seed", str(2**63 - 1), "--episodes", "2"],
+            "--seed",
+        ),
+        (["train", "Hopper-v5", "--budget", "1", "--seed", str(2**63)], "--seed"),
+        (["bench", "Hopper-v5", "--states", "1", "--seed", str(2**64)], "--seed"),
     ],
 )
 def test_cli_bad_input_is_one_line_and_exit_2(args, needle):
@@ -40,6 +50,24 @@ def test_cli_bad_input_is_one_line_and_exit_2(args, needle):
     assert needle in lines[0]
     assert "Traceback" not in result.stderr
     assert result.stdout == ""
+
+
+def test_video_into_a_directory_is_refused_before_playing(tmp_path):
+    (tmp_path / "x.mp4").mkdir()
+    result = run_cli("play", "Hopper-v5", "--max-steps", "1", "--video", str(tmp_path / "x.mp4"))
+    assert result.returncode == 2 and "is a directory" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_the_largest_seed_plays(tmp_path):
+    out = tmp_path / "trajectories"
+    result = run_cli(
+        "play", "InvertedPendulum-v5", "--max-steps", "2", "--horizon", "2", "--generations",
+        "1", "--seed", str(2**63 - 1), "--json", "--save-trajectories", str(out),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    with np.load(next(out.glob("*.npz"))) as saved:
+        assert int(saved["seed"]) == 2**63 - 1
 
 
 def test_unknown_env_error_lists_what_is_supported():

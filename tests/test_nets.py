@@ -56,7 +56,7 @@ def test_loss_matches_a_hand_computed_case():
     assert np.isclose(float(grads["policy/log_std"][0]), np.mean(1 - z**2), rtol=1e-5)
 
 
-def test_jitted_updates_reduce_the_loss_and_clip_gradients():
+def test_jitted_updates_reduce_the_loss():
     params = small_params()
     optimizer = nets.make_optimizer(nets.LearnConfig())
     state = optimizer.init(params)
@@ -70,6 +70,31 @@ def test_jitted_updates_reduce_the_loss_and_clip_gradients():
     last = float(nets.loss_fn(params, obs[0], actions[0], returns[0])[0])
     assert last < first - 0.5
     assert set(losses) == {"policy_loss", "value_loss"}
+
+
+def test_an_update_clips_the_gradient_to_global_norm_then_applies_rmsprop():
+    """One update by hand: g scaled to global norm 0.5, nu = decay + (1 - decay) g^2 (the mean
+    square starts at 1), p -= lr g / sqrt(nu + eps)."""
+    config = nets.LearnConfig()
+    params = small_params()
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((1, 32, 3)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (1, 32, 2)).astype(np.float32)
+    returns = np.full((1, 32), 100.0, np.float32)  # far from V(s) = 0: a large gradient
+    grads = jax.grad(lambda p: nets.loss_fn(p, obs[0], actions[0], returns[0])[0])(params)
+    norm = math.sqrt(sum(float(jnp.sum(g.astype(jnp.float64) ** 2)) for g in grads.values()))
+    assert norm > 20 * config.max_grad_norm  # clipping matters here
+    optimizer = nets.make_optimizer(config)
+    updated, _, _ = nets.train_steps(
+        optimizer, params, optimizer.init(params), obs, actions, returns
+    )
+    for name, grad in grads.items():
+        g = np.asarray(grad, np.float64) * config.max_grad_norm / norm
+        nu = config.rms_decay + (1 - config.rms_decay) * g**2
+        expected = np.asarray(params[name], np.float64) - (
+            config.learning_rate * g / np.sqrt(nu + config.rms_eps)
+        )
+        np.testing.assert_allclose(updated[name], expected, rtol=1e-4, atol=1e-6, err_msg=name)
 
 
 def test_numpy_inference_equals_jax():

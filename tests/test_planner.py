@@ -132,18 +132,29 @@ class ConstantPrior:
         return np.full(len(obs), 2.0)
 
 
-def test_prior_hook_seeds_generation_one_and_adds_the_value_term():
+def fallen(model, state):
+    """`state` with the Hopper's torso below its healthy height: the first step terminates."""
+    physics, record = state.physics.copy(), {k: v.copy() for k, v in state.record.items()}
+    physics[1 + 1] = record["qpos"][1] = 0.5  # [time, qpos...]: qpos[1] is the height z
+    return SimState(physics, state.warmstart, record)
+
+
+@pytest.mark.parametrize("falls", [False, True])
+def test_prior_hook_seeds_generation_one_and_adds_the_value_term(falls):
     env, model = hopper()
     env.reset(seed=0)
     config = PlannerConfig(horizon=5, generations=1)
     action = np.array([0.1, -0.2, 0.3])
     planner = Planner(model, config, np.random.default_rng(0), prior=ConstantPrior(action))
     state = model.capture(env.unwrapped.data)
-    result = planner.plan(state)
-    np.testing.assert_array_equal(result.actions, np.tile(action, (5, 1)))
+    result = planner.plan(fallen(model, state) if falls else state)
+    assert result.terminated == falls and result.length == (1 if falls else 5)
+    np.testing.assert_array_equal(
+        result.actions[: result.length], np.tile(action, (5, 1))[: result.length]
+    )
     discount = config.gamma ** np.arange(5)
     expected = config.reward_scale * result.rewards @ discount
-    if not result.terminated:  # a time limit is not terminal: bootstrap with V
+    if not falls:  # s_L is not terminal (a time limit is not): bootstrap with V(s_L) = 2
         expected += config.gamma**result.length * 2.0
-    assert np.isclose(result.fitness, expected)
+    assert np.isclose(result.fitness, expected, rtol=1e-12)
     assert np.isclose(result.returns[0], result.fitness)

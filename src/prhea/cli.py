@@ -8,6 +8,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import NoReturn
 
@@ -26,6 +27,9 @@ from prhea.optim import OPTIMIZERS, option_fields  # noqa: E402
 from prhea.optim.controls import INTERPOLATIONS  # noqa: E402
 from prhea.sim.backends import BACKENDS  # noqa: E402
 from prhea.sim.mujoco import MAX_THREADS, make_env  # noqa: E402
+
+SEED_MAX = 2**63 - 1  # seeds key JAX's generator and are saved as int64 (trajectories)
+VIDEO_SUFFIX = ".mp4"  # the container VideoRecorder writes
 
 
 class UsageError(ValueError):
@@ -232,12 +236,15 @@ def build_parser() -> argparse.ArgumentParser:
         "InvertedDoublePendulum-v5, Swimmer-v5)",
     )
     play.add_argument("--episodes", type=_at_least(1), default=1, help="number of episodes to play")
-    play.add_argument("--seed", type=_at_least(0), default=0, help="episode i resets with seed + i")
+    play.add_argument(
+        "--seed", type=_at_least(0, SEED_MAX), default=0, help="episode i resets with seed + i"
+    )
     play.add_argument(
         "--max-steps",
         type=_at_least(1),
         default=None,
-        help="stop each episode after this many steps (default: the env's time limit)",
+        help="stop each episode after this many steps (default: the env's time limit, 1000 "
+        "steps for the paper's tasks; 1000 where the env has none)",
     )
     play.add_argument(
         "--save-trajectories",
@@ -251,8 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         metavar="FILE",
         default=None,
-        help="record the first episode as an MP4 (offscreen MuJoCo rendering, through the "
-        "model's tracking camera where it has one; MUJOCO_GL defaults to egl)",
+        help="record the first episode as an MP4 file, FILE ending in .mp4 (offscreen MuJoCo "
+        "rendering, through the model's tracking camera where it has one; MUJOCO_GL defaults "
+        "to egl)",
     )
     play.add_argument(
         "--json", action="store_true", help="print one JSON object on stdout and nothing else"
@@ -268,7 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
         "counts simulator steps spent planning. Ctrl-C or SIGTERM checkpoints and exits 0.",
     )
     train.add_argument("env_id", nargs="?", default=None, help="Gymnasium id, e.g. Hopper-v5")
-    train.add_argument("--seed", type=_at_least(0), default=0, help="run seed (networks, search)")
+    train.add_argument(
+        "--seed", type=_at_least(0, SEED_MAX), default=0, help="run seed (networks, search)"
+    )
     train.add_argument(
         "--budget",
         type=_at_least(1),
@@ -419,7 +429,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--states", type=_at_least(1), default=10, help="number of episode states to time on"
     )
-    bench.add_argument("--seed", type=_at_least(0), default=0, help="episode and planner seed")
+    bench.add_argument(
+        "--seed", type=_at_least(0, SEED_MAX), default=0, help="episode and planner seed"
+    )
     bench.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     bench.add_argument(
         "--horizon", type=_at_least(1), default=20, help="planning horizon H in env steps"
@@ -466,6 +478,10 @@ def cmd_play(args: argparse.Namespace) -> int:
         raise UsageError("--algo prhea needs --checkpoint RUN_DIR")
     if args.algo == "rhea" and args.checkpoint is not None:
         raise UsageError("--checkpoint is for --algo prhea")
+    if args.seed + args.episodes - 1 > SEED_MAX:
+        raise UsageError(f"--seed + --episodes - 1 must be at most {SEED_MAX} (int64 seeds)")
+    if args.video is not None:
+        _check_video_path(args.video)
     config = _planner_config(args)
     env = make_env(args.env_id, **({"render_mode": "rgb_array"} if args.video else {}))
     limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 1000
@@ -532,6 +548,17 @@ def cmd_play(args: argparse.Namespace) -> int:
             f"return {result['mean']:.2f} +- {result['std']:.2f} over {len(episodes)} episode(s)"
         )
     return 0
+
+
+def _check_video_path(path: Path) -> None:
+    """Refuse, before any episode is played, a video path that cannot be written."""
+    if path.suffix.lower() != VIDEO_SUFFIX:
+        raise UsageError(f"--video writes MP4 files: give a FILE ending in .mp4, not {path}")
+    if path.is_dir():
+        raise UsageError(f"--video {path} is a directory; give a FILE ending in .mp4")
+    path.parent.mkdir(parents=True, exist_ok=True)  # an OSError names the path
+    with tempfile.TemporaryFile(dir=path.parent):  # the recorder writes its frames there
+        pass
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -643,6 +670,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     skip = ("horizon", "generations", "population_size")
     options = {k: v for k, v in _planner_fields(args).items() if k not in skip}
     _planner_config(args)  # a clear error for bad planner options
+    make_env(args.env_id).close()  # and for an unknown id, before the bar is drawn
     bar = _progress(args.states, f"bench {args.env_id}", args.json)
     result = run_bench(
         args.env_id,
@@ -679,6 +707,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     from prhea.checkpoint import CheckpointError
     from prhea.experiment import ExperimentError, JobInterruptedError
+    from prhea.kernel import StaleKernelError
     from prhea.play import ForwardModelMismatchError, NoRenderingError
     from prhea.report import ReportError
     from prhea.sim.mujoco import UnsupportedEnvError
@@ -705,19 +734,45 @@ def main(argv: list[str] | None = None) -> int:
         ExperimentError,
         ReportError,
         LearnerUnavailableError,
+        StaleKernelError,
     ) as exc:
-        print(f"prhea: error: {_one_line(exc)}", file=sys.stderr)
+        _say(f"prhea: error: {_one_line(exc)}")
         return 2
     except ForwardModelMismatchError as exc:
-        print(f"prhea: error: {_one_line(exc)}", file=sys.stderr)
+        _say(f"prhea: error: {_one_line(exc)}")
         return 1
     except (KeyboardInterrupt, JobInterruptedError):
-        print("prhea: interrupted; what finished is saved, and a rerun resumes", file=sys.stderr)
+        _say(f"prhea: interrupted; {_what_was_kept(args)}")
         return 130
 
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())
+
+
+def _say(line: str) -> None:
+    """Print `line` on stderr on a line of its own: progress bars still drawn (an error cut
+    their loop short) are closed first, so that the line does not continue a bar's."""
+    tqdm = sys.modules.get("tqdm")
+    shown = [b for b in getattr(getattr(tqdm, "tqdm", None), "_instances", ()) if not b.disable]
+    for bar in shown:
+        bar.close()  # on a terminal, this erases the bar's line
+    if shown and not sys.stderr.isatty():
+        sys.stderr.write("\n")  # elsewhere, its text stays: end its line
+    print(line, file=sys.stderr)
+
+
+def _what_was_kept(args: argparse.Namespace) -> str:
+    """What an interrupted command leaves behind, for the line that says it stopped."""
+    if args.command == "play":
+        kept = (
+            f"the finished episodes' trajectories are in {args.save_trajectories}"
+            if args.save_trajectories is not None
+            else "nothing was saved (--save-trajectories DIR keeps each finished episode)"
+        )
+        video = f", and {args.video} if its episode finished" if args.video else ""
+        return f"{kept}{video}; play has no resume: a rerun plays every episode again"
+    return "what finished is saved, and a rerun resumes"
 
 
 def _quiet_mujoco_warnings() -> None:

@@ -3,7 +3,7 @@
 Policy: obs -> 128 -> 128 (leaky ReLU, alpha 0.2) -> action mean, plus a state-independent
 log-std vector. Value: obs -> 128 -> 128 -> 1. They share no parameters. Weights start
 orthogonal (gain sqrt 2; heads 0.01 for the policy mean, 1.0 for the value), biases 0,
-log-std 0 (NOTES.md).
+log-std 0, as in the authors' implementation (docs/implementation-notes.md).
 
 Loss (equation 5): -log p(a* | s) + 0.5 (R* - V(s))^2, averaged over a minibatch. RMSProp
 (lr 3e-3, decay 0.99, eps 1e-5 inside the square root, mean square starting at 1 as in

@@ -30,6 +30,22 @@ class ForwardModelMismatchError(RuntimeError):
     """The env's reward differs from the planner's prediction for the same action."""
 
 
+REWARD_TOLERANCE = 1e-9  # relative, and absolute below 1: the models are exact to round-off
+
+
+def check_reward(
+    reward: float, predicted: float, where: str, tolerance: float = REWARD_TOLERANCE
+) -> None:
+    """Raise `ForwardModelMismatchError` unless the real env's `reward` equals the planner's
+    `predicted` one for the same action (a NaN on either side never does); `where` names the
+    step in the message. Real play and training check every executed step with it."""
+    if not abs(reward - predicted) <= tolerance * max(1.0, abs(reward)):
+        raise ForwardModelMismatchError(
+            f"{where}: env reward {reward!r} != predicted {predicted!r}; "
+            "the forward model does not match this env"
+        )
+
+
 @dataclass(frozen=True)
 class Episode:
     seed: int
@@ -65,7 +81,7 @@ def play_episode(
     seed: int,
     max_steps: int,
     on_step: StepCallback | None = None,
-    tolerance: float = 1e-9,
+    tolerance: float = REWARD_TOLERANCE,
     on_frame: Callable[[], None] | None = None,
 ) -> Episode:
     """Play one episode from `env.reset(seed=seed)`, planning every step.
@@ -85,11 +101,7 @@ def play_episode(
         plan = planner.plan(planner.model.capture(data))
         action = plan.actions[0]
         _, reward, terminated, truncated, _ = env.step(action)
-        if abs(reward - plan.rewards[0]) > tolerance * max(1.0, abs(reward)):
-            raise ForwardModelMismatchError(
-                f"step {step}: env reward {reward!r} != predicted {plan.rewards[0]!r}; "
-                "the forward model does not match this env"
-            )
+        check_reward(reward, plan.rewards[0], f"step {step}", tolerance)
         planner.advance(1)
         if on_frame is not None:
             on_frame()

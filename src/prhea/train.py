@@ -38,7 +38,7 @@ from prhea.files import atomic_write_bytes, save_png
 from prhea.learner import make_learner
 from prhea.nets import LearnConfig, init_params
 from prhea.planner import Planner
-from prhea.play import ForwardModelMismatchError
+from prhea.play import check_reward
 from prhea.prior import LearnedPrior
 from prhea.sim import SimState, make_env, make_forward_model
 from prhea.sim.envcopy import EnvCopyModel
@@ -317,11 +317,7 @@ class Trainer:
         for t in range(steps):
             observations.append(self.model.observation(self.model.capture(data)))
             _, reward, terminated, _, _ = self.env.step(plan.actions[t])
-            if abs(reward - plan.rewards[t]) > 1e-9 * max(1.0, abs(reward)):
-                raise ForwardModelMismatchError(
-                    f"cycle {c.cycles}, step {t}: env reward {reward!r} != predicted "
-                    f"{plan.rewards[t]!r}; the forward model does not match this env"
-                )
+            check_reward(reward, plan.rewards[t], f"cycle {c.cycles}, step {t}")
             executed += 1
             c.executed_steps += 1
             c.episode_length += 1

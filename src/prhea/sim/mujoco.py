@@ -40,6 +40,22 @@ MAX_THREADS = 256  # the native kernel's limit
 MJ_MAXVAL = 1e10  # MuJoCo's mjMAXVAL: larger qpos/qvel/qacc values make it reset the data
 
 
+class MuJoCoWarning(RuntimeWarning):
+    """A warning of MuJoCo's, e.g. a diverged state that the planner simulated (and will
+    not pick)."""
+
+
+def _warn(message: str) -> None:
+    warnings.warn(f"MuJoCo: {message.strip()}", MuJoCoWarning, stacklevel=1)
+
+
+# Without a handler of its own, MuJoCo writes each warning to MUJOCO_LOG.TXT in the working
+# directory and prints it on stdout; prhea turns them into Python warnings instead, unless the
+# application has set a handler (the CLI prints them on stderr).
+if mujoco.get_mju_user_warning() is None:
+    mujoco.set_mju_user_warning(_warn)
+
+
 class UnsupportedEnvError(ValueError):
     """The env cannot be simulated by prhea; the message lists what is supported."""
 

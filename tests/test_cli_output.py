@@ -1,0 +1,121 @@
+"""What the CLI and the API leave on the screen and on disk: errors on their own line, an
+interrupted play that says what it kept, help that states defaults, no MuJoCo log file, one
+reward check, and no reference to a file the repository lacks."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prhea import cli
+from prhea.planner import Planner
+from prhea.play import ForwardModelMismatchError, check_reward
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _raise(error):
+    def plan(self, state):
+        raise error
+
+    return plan
+
+
+def test_an_error_under_a_progress_bar_starts_its_own_line(monkeypatch, capsys):
+    monkeypatch.setattr(Planner, "plan", _raise(ForwardModelMismatchError("step 0: test")))
+    assert cli.main(["play", "InvertedPendulum-v5", "--max-steps", "5"]) == 1
+    err = capsys.readouterr().err
+    assert "episode 1/1" in err  # the bar was drawn
+    assert re.search(r"(^|\n)prhea: error: step 0: test\n$", err), repr(err)
+
+
+def test_ctrl_c_in_play_says_what_was_kept(monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(Planner, "plan", _raise(KeyboardInterrupt()))
+    args = ["play", "InvertedPendulum-v5", "--max-steps", "5", "--no-progress"]
+    assert cli.main(args) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nothing was saved" in err[0] and "no resume" in err[0], err
+    assert cli.main([*args, "--save-trajectories", str(tmp_path)]) == 130
+    err = capsys.readouterr().err
+    assert f"trajectories are in {tmp_path}" in err and "a rerun resumes" not in err
+
+
+def test_play_help_states_the_max_steps_default():
+    result = subprocess.run(
+        [sys.executable, "-m", "prhea.cli", "play", "--help"], capture_output=True, text=True
+    )
+    text = " ".join(result.stdout.split())
+    option = text[text.rindex("--max-steps MAX_STEPS") :]
+    assert re.match(r"--max-steps MAX_STEPS [^-]*\(default: [^)]*1000", option), option[:200]
+
+
+def test_the_python_api_leaves_no_mujoco_log(tmp_path):
+    script = """
+import numpy as np
+import prhea
+from prhea.sim import SimState
+env = prhea.make_env("Hopper-v5")
+env.reset(seed=0)
+model = prhea.make_forward_model(env, threads=1)
+good = model.capture(env.unwrapped.data)
+physics, nq = good.physics.copy(), model.model.nq
+physics[1 + nq : 1 + nq + model.model.nv] = 1e12  # MuJoCo warns about, and resets, this
+bad = SimState(physics, good.warmstart, good.record)
+assert model.simulate(bad, np.zeros((2, 3, 3))).diverged.all()
+"""
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path
+    )
+    assert result.returncode == 0, result.stderr
+    assert "MuJoCo: Nan, Inf or huge value" in result.stderr  # a Python warning
+    assert result.stdout == ""
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("reward", "predicted", "ok"),
+    [
+        (1.0, 1.0, True),
+        (1e6, 1e6 * (1 + 1e-10), True),  # relative above 1
+        (1e-3, 1e-3 + 1e-10, True),  # absolute below 1
+        (1.0, 1.0 + 1e-8, False),
+        (1.0, float("nan"), False),  # NaN never matches
+        (float("nan"), float("nan"), False),
+    ],
+)
+def test_one_reward_check_serves_play_and_training(reward, predicted, ok):
+    if ok:
+        check_reward(reward, predicted, "step 3")
+    else:
+        with pytest.raises(ForwardModelMismatchError, match="step 3: env reward"):
+            check_reward(reward, predicted, "step 3")
+
+
+def test_play_and_train_check_rewards_with_the_one_helper():
+    sources = {m: (ROOT / "src" / "prhea" / m).read_text() for m in ("play.py", "train.py")}
+    assert all("check_reward(" in source for source in sources.values())
+    assert sources["play.py"].count("!= predicted") == 1  # in check_reward
+    assert "!= predicted" not in sources["train.py"]
+
+
+def test_no_file_cites_a_notes_file_the_repository_lacks():
+    name = "NOTES" + ".md"
+    files = subprocess.run(
+        ["git", "ls-files"], capture_output=True, text=True, cwd=ROOT, check=True
+    ).stdout.split()
+    citing = [
+        f
+        for f in files
+        if (ROOT / f).is_file()
+        and not f.startswith("experiments/")
+        and name in (ROOT / f).read_text(errors="ignore")
+    ]
+    assert citing == [] and not (ROOT / name).exists()
+    assert (ROOT / "docs" / "implementation-notes.md").is_file()
+
+
+def test_seeds_fit_in_int64_everywhere():
+    assert np.iinfo(np.int64).max == cli.SEED_MAX
