@@ -69,12 +69,12 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     ("content", "needle"),
     [
         ("not toml [", "cannot read grid"),
-        ("tasks = ['Hopper-v5']\nseeds = [0]", "malformed"),
+        ("tasks = ['Hopper-v5']\nseeds = [0]", "needs at least one [[algos]] table"),
         (
             "tasks = ['Nope-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='rhea'",
             "unknown environment",
         ),
-        ("tasks = ['Hopper-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='ppo'", "rhea or prhea"),
+        ("tasks = ['Hopper-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='sac'", "rhea, prhea, ppo"),
         ("tasks = ['Hopper-v5']\nseeds = [0, 0]\n[[algos]]\nname='a'\nalgo='rhea'", "seed listed"),
         (
             "tasks = ['Hopper-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='rhea'\n"

@@ -1,351 +1,152 @@
-"""Experiment grids: tasks x algorithms x seeds, each job trains (p-RHEA) and/or plays.
+"""Running a grid (`prhea.grid`): its jobs in a local process pool or on Ray.
 
-A grid comes from a TOML file (see `examples/`). Every job writes its own directory under
-the experiment directory: `train/` (a training run, for p-RHEA) and `results.json` (the
-real-play episodes). A job with `results.json` is finished and is skipped on a rerun; an
-interrupted training run is resumed (`prhea.train`), and an interrupted job replays only
-its unfinished episodes. Jobs run in a local process pool (or on Ray), the most work first,
-with the machine's cores split between the concurrent jobs. `TimeLeft` reads the time left
-off the jobs' files; Ctrl-C or SIGTERM stops the grid and its running jobs cleanly.
+Every job writes its own directory under the experiment directory: `job.json` (its
+settings), `train/` (a training run, for p-RHEA and PPO), `episodes/` and `results.json`
+(the real-play episodes). A job with `results.json` is finished and is skipped on a rerun;
+an interrupted training run is resumed (`prhea.train`), and an interrupted job replays only
+its unfinished episodes, a long episode from where it stopped. A rerun of an edited grid is
+checked against each job's `job.json`: a job whose settings changed is refused (or, with
+`force`, deleted and run again); a job given more episodes plays the missing ones. Jobs run
+the most work first, with the machine's cores split between the concurrent jobs, and one
+`prhea experiment` at a time holds an experiment directory. `prhea.timeleft` reads the time
+left off the jobs' files; Ctrl-C or SIGTERM stops the grid and its running jobs cleanly.
 """
 
 from __future__ import annotations
 
 import contextlib
-import functools
 import json
 import math
 import multiprocessing
 import os
+import shutil
 import signal
 import threading
 import time
-import tomllib
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from prhea.config import default_budget
 from prhea.files import atomic_write_bytes
-from prhea.optim.cmaes import paper_population_size
+from prhea.grid import Algo, ExperimentError, Grid, Job, jobs_of, load_grid
+from prhea.jobs import KINDS, JobInterruptedError
+from prhea.locks import locked
+from prhea.play import save_trajectory
 from prhea.sim.mujoco import default_threads
 from prhea.stopping import STOP_SIGNALS, handling
+from prhea.timeleft import (
+    JobCost,
+    JobFiles,
+    TimeLeft,
+    duration_text,
+    job_cost,
+    read_job_files,
+    saved_budget,
+    time_left_at,
+    training_progress,
+)
+
+__all__ = [
+    "Algo",
+    "ExperimentError",
+    "Grid",
+    "Job",
+    "JobCost",
+    "JobFiles",
+    "JobInterruptedError",
+    "TimeLeft",
+    "changed_jobs",
+    "duration_text",
+    "grid_status",
+    "job_cost",
+    "jobs_of",
+    "load_grid",
+    "read_job_files",
+    "run_experiment",
+    "run_job",
+    "saved_budget",
+    "time_left_at",
+    "training_progress",
+]
+
+JOB_FILE = "job.json"
 
 
-class ExperimentError(ValueError):
-    """A grid file that cannot be run; the message says what is wrong."""
+def changed_jobs(jobs: list[Job], out: Path) -> dict[str, list[str]]:
+    """The jobs under `out` whose directory holds results of other settings than the
+    grid's now: job key -> what changed ("horizon 20 -> 50"). More episodes than before is
+    no change: the job plays the missing ones. A directory from before `job.json` existed
+    is checked against what its results and training config record, and adopted."""
+    changed = {}
+    for job in jobs:
+        folder = out / job.key
+        if not folder.exists():
+            continue
+        saved = _saved_settings(folder)
+        wanted = job.settings()
+        diffs = []
+        for key in sorted(set(saved) | set(wanted)):
+            old, new = saved.get(key), wanted.get(key)
+            if key not in saved or old == new:
+                continue
+            if key == "episodes" and isinstance(old, int) and new > old:
+                continue
+            diffs.append(f"{key} {_short(old)} -> {_short(new)}")
+        if diffs:
+            changed[job.key] = diffs
+    return changed
 
 
-class JobInterruptedError(RuntimeError):
-    """A job's training was stopped (signal) before its budget; a rerun resumes it."""
+def _short(value: Any) -> str:
+    return json.dumps(value, sort_keys=True) if isinstance(value, dict | list) else str(value)
 
 
-@dataclass(frozen=True)
-class Algo:
-    """One column of the paper's tables: RHEA with a horizon, or p-RHEA (trained first)."""
-
-    name: str
-    kind: str  # "rhea" or "prhea"
-    horizon: int = 20
-    generations: int = 20
-    budget: dict[str, int] = field(default_factory=dict)
-    """p-RHEA training budget per task id; a task not listed gets the paper's."""
-
-
-@dataclass(frozen=True)
-class Grid:
-    name: str
-    tasks: tuple[str, ...]
-    algos: tuple[Algo, ...]
-    seeds: tuple[int, ...]
-    episodes: int
-    max_steps: int | None = None
-
-
-@dataclass(frozen=True)
-class Job:
-    task: str
-    algo: Algo
-    seed: int
-    episodes: int
-    max_steps: int | None
-
-    @property
-    def key(self) -> str:
-        return f"{self.task}/{self.algo.name}/seed{self.seed}"
-
-
-def load_grid(path: Path) -> Grid:
-    """Parse a grid file; every defect is an `ExperimentError` naming the file."""
-    try:
-        raw = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ExperimentError(f"cannot read grid {path}: {exc}") from None
-    try:
-        algos = tuple(
-            Algo(
-                name=str(a["name"]),
-                kind=str(a["algo"]),
-                horizon=int(a.get("horizon", 20)),
-                generations=int(a.get("generations", 5 if a["algo"] == "prhea" else 20)),
-                budget={str(k): int(v) for k, v in a.get("budget", {}).items()},
-            )
-            for a in raw["algos"]
-        )
-        grid = Grid(
-            name=str(raw.get("name", Path(path).stem)),
-            tasks=tuple(str(t) for t in raw["tasks"]),
-            algos=algos,
-            seeds=tuple(int(s) for s in raw["seeds"]),
-            episodes=int(raw.get("episodes", 10)),
-            max_steps=int(raw["max_steps"]) if "max_steps" in raw else None,
-        )
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ExperimentError(f"grid {path} is malformed ({type(exc).__name__}: {exc})") from None
-    for kind, names in (
-        ("task", grid.tasks),
-        ("algo name", [a.name for a in grid.algos]),
-        ("seed", grid.seeds),
-    ):
-        repeated = sorted({str(n) for n in names if names.count(n) > 1})
-        if repeated:  # two jobs would share one directory
-            raise ExperimentError(f"grid {path}: {kind} listed twice: {', '.join(repeated)}")
-    for algo in grid.algos:
-        if algo.kind not in ("rhea", "prhea"):
-            raise ExperimentError(f"grid {path}: algo {algo.name!r} must be rhea or prhea")
-        if algo.horizon < 1 or algo.generations < 1:
-            raise ExperimentError(
-                f"grid {path}: algo {algo.name!r} needs horizon, generations >= 1"
-            )
-    if not grid.tasks or not grid.algos or not grid.seeds or grid.episodes < 1:
-        raise ExperimentError(f"grid {path} needs tasks, algos, seeds and episodes >= 1")
-    return grid
-
-
-def jobs_of(grid: Grid) -> list[Job]:
-    return [
-        Job(task, algo, seed, grid.episodes, grid.max_steps)
-        for task in grid.tasks
-        for algo in grid.algos
-        for seed in grid.seeds
-    ]
-
-
-@dataclass(frozen=True)
-class JobCost:
-    """A job's work in simulator steps, known up front: its training budget, and the bound of
-    one evaluation episode, at full length (limit x NG x NP x H)."""
-
-    training: int
-    episode_bound: int
-    episodes: int
-
-
-@dataclass(frozen=True)
-class JobFiles:
-    """What a job's files show done: training steps, each finished evaluation episode's
-    steps, and the wall seconds the job spent on them."""
-
-    started: bool
-    finished: bool
-    trained: int
-    played: tuple[int, ...]
-    wall_s: float
-
-
-def _episode_limit(job: Job, spec: Any) -> int:
-    """The steps an evaluation episode of `job` may last (`spec`: the env's)."""
-    return job.max_steps or (spec.max_episode_steps if spec else None) or 1000
-
-
-@functools.cache
-def _task_facts(task: str) -> tuple[int, Any, float]:
-    """(action dim, the env's spec, CPU seconds per env step of raw MuJoCo on one core)."""
-    import mujoco
-
-    from prhea.sim.mujoco import make_env
-
-    env = make_env(task)
-    try:
-        model, data, skip = env.unwrapped.model, env.unwrapped.data, env.unwrapped.frame_skip
-        best = math.inf
-        for _ in range(3):  # CPU time, the fastest of three, so that a busy machine counts less
-            env.reset(seed=0)
-            started, steps = time.thread_time(), 0
-            while time.thread_time() - started < 0.005:
-                mujoco.mj_step(model, data, nstep=skip)
-                steps += 1
-            best = min(best, (time.thread_time() - started) / steps)
-        return int(np.prod(env.action_space.shape)), env.spec, best
-    finally:
-        env.close()
-
-
-def job_cost(job: Job, folder: Path | None = None) -> JobCost:
-    """The simulator steps `job` will spend at most: its training budget (the one saved in
-    `folder`'s training run once there is one, which a resumed run keeps) and its episodes."""
-    action_dim, spec, _ = _task_facts(job.task)
-    population = paper_population_size(job.algo.horizon * action_dim)
-    episode_bound = _episode_limit(job, spec) * job.algo.generations * population
-    training = 0
-    if job.algo.kind == "prhea":
-        saved = saved_budget(folder) if folder is not None else None
-        training = saved or job.algo.budget.get(job.task, 0) or default_budget(job.task)
-    return JobCost(training, episode_bound * job.algo.horizon, job.episodes)
-
-
-def saved_budget(folder: Path) -> int | None:
-    """The training budget a job's run saved (a resumed run keeps it), None before it has
-    one."""
-    path = folder / "train" / "config.json"
-    if not path.exists():
-        return None
-    config = json.loads(path.read_text())["config"]
-    return int(config["budget"]) or default_budget(config["env_id"])
-
-
-def read_job_files(folder: Path) -> JobFiles:
-    """A job folder's progress; a folder that does not exist yet shows nothing done."""
-    trained, training_s = training_progress(folder / "train")
+def _saved_settings(folder: Path) -> dict[str, Any]:
+    """What a job directory says it ran with: `job.json`, or for an older directory what
+    `results.json` and `train/config.json` record."""
+    path = folder / JOB_FILE
+    if path.exists():
+        return json.loads(path.read_text())
+    saved: dict[str, Any] = {}
     results = folder / "results.json"
     if results.exists():
-        episodes = json.loads(results.read_text())["episodes"]
-    else:
-        paths = sorted((folder / "episodes").glob("episode*.json"))
-        episodes = [json.loads(path.read_text()) for path in paths]
-    if episodes:  # evaluation starts once training is over, after its last progress row
-        trained = max(trained, saved_budget(folder) or 0)
-    return JobFiles(
-        (folder / "train" / "config.json").exists() or bool(episodes) or results.exists(),
-        results.exists(),
-        trained,
-        tuple(int(e["sim_steps"]) for e in episodes),
-        training_s + sum(float(e.get("wall_s", 0.0)) for e in episodes),
-    )
+        data = json.loads(results.read_text())
+        for key in ("kind", "horizon", "generations", "max_steps", "seed"):
+            if key in data:
+                saved[key] = data[key]
+        saved["episodes"] = len(data.get("episodes", []))
+    config_path = folder / "train" / "config.json"
+    if config_path.exists():
+        config = json.loads(config_path.read_text())["config"]
+        saved["seed"] = config.get("seed")
+        budget = saved_budget(folder)
+        if budget is not None:
+            saved["budget"] = budget
+    return saved
 
 
-def training_progress(run_dir: Path) -> tuple[int, float]:
-    """(simulator steps, wall seconds) of a training run's last whole progress row; zeros
-    before its first."""
-    try:
-        with open(run_dir / "progress.csv", "rb") as f:
-            header = f.readline().decode(errors="replace").strip().split(",")
-            f.seek(0, 2)
-            f.seek(max(0, f.tell() - 4096))
-            tail = f.read().decode(errors="replace")
-    except OSError:
-        return 0, 0.0
-    if "sim_steps" not in header or "wall_s" not in header:
-        return 0, 0.0
-    steps_at, wall_at = header.index("sim_steps"), header.index("wall_s")
-    for row in reversed(tail.split("\n")[:-1]):  # after the last newline: a row being written
-        fields = row.split(",")
-        try:
-            return int(fields[steps_at]), float(fields[wall_at])
-        except (ValueError, IndexError):  # the header, or a piece cut by the 4 KiB window
-            continue
-    return 0, 0.0
-
-
-JobRow = tuple[Job, JobFiles, float]  # a job, its files, its unplayed episodes' expected steps
-
-
-class TimeLeft:
-    """A grid's time left, from its jobs' files.
-
-    Work is counted in seconds of raw MuJoCo on one core: simulator steps times the task's
-    measured cost per step, so that a Humanoid step weighs more than a Swimmer step. An
-    evaluation episode not yet played is expected to cost what the finished episodes of the
-    same task and algorithm cost on average (Hopper's RHEA episodes end early), else its
-    full-length bound. The speed is the work the jobs' files record per second of their wall
-    time, one job at a time; it is steadier than the rate of the last minutes, which moves in
-    steps of whole training or evaluation episodes. The time left is the work left at that
-    speed on each of `slots` workers, but no less than the largest job's work left on one,
-    which is how a grid ends."""
-
-    def __init__(self, jobs: list[Job], out: Path) -> None:
-        self.jobs, self.out = jobs, out
-        self.costs = {job.key: job_cost(job, out / job.key) for job in jobs}
-        self.step_seconds = {job.task: _task_facts(job.task)[2] for job in jobs}
-        self._finished: dict[str, JobFiles] = {}
-
-    def files(self, job: Job) -> JobFiles:
-        if job.key in self._finished:
-            return self._finished[job.key]
-        files = read_job_files(self.out / job.key)
-        if files.finished:
-            self._finished[job.key] = files
-        return files
-
-    def work(self, rows: list[JobRow] | None = None) -> tuple[float, dict[str, float]]:
-        """(work done, each job's work left), in seconds of raw MuJoCo on one core, from
-        `rows` (`jobs_files()`, read now if not given)."""
-        done, left = 0.0, {}
-        for job, files, per_episode in rows if rows is not None else self.jobs_files():
-            cost, weight = self.costs[job.key], self.step_seconds[job.task]
-            trained = min(files.trained, cost.training)
-            done += weight * (trained + sum(files.played))
-            episodes_left = max(0, cost.episodes - len(files.played))
-            left[job.key] = (
-                0.0
-                if files.finished
-                else weight * (cost.training - trained + episodes_left * per_episode)
-            )
-        return done, left
-
-    def jobs_files(self) -> list[JobRow]:
-        """Each job, its files, and the steps its unplayed episodes are expected to cost."""
-        files = {job.key: self.files(job) for job in self.jobs}
-        played: dict[tuple[str, str], list[int]] = {}
-        for job in self.jobs:
-            played.setdefault((job.task, job.algo.name), []).extend(files[job.key].played)
-        rows = []
-        for job in self.jobs:
-            seen = played[(job.task, job.algo.name)]
-            per_episode = float(np.mean(seen)) if seen else self.costs[job.key].episode_bound
-            rows.append((job, files[job.key], per_episode))
-        return rows
-
-    def recorded_speed(self, rows: list[JobRow] | None = None) -> float | None:
-        """Work per wall second of one job, over all the work the files record."""
-        rows = rows if rows is not None else self.jobs_files()
-        done, _ = self.work(rows)
-        wall = sum(files.wall_s for _, files, _ in rows)
-        return done / wall if wall > 0 else None
-
-    def seconds(self, slots: int) -> float:
-        """The estimated time left on `slots` workers; NaN before the files record any work."""
-        rows = self.jobs_files()
-        _, left = self.work(rows)
-        speed = self.recorded_speed(rows)
-        return time_left_at(left, speed * slots if speed else math.nan, slots)
-
-
-def time_left_at(left: dict[str, float], rate: float, slots: int) -> float:
-    """Seconds to do each job's work `left` at `rate` (work per second, over `slots`
-    workers): no less than the largest job on one worker, which is how a grid ends."""
-    if not any(left.values()):
-        return 0.0
-    if not rate > 0:
-        return math.nan
-    return max(sum(left.values()) / rate, max(left.values()) * slots / rate)
-
-
-def duration_text(seconds: float) -> str:
-    """A time as a person reads it: 40 s, 25 min, 3 h 05 min; "?" for NaN."""
-    if not math.isfinite(seconds):
-        return "?"
-    seconds = max(seconds, 0.0)
-    if seconds < 90:
-        return f"{seconds:.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.0f} min"
-    hours, minutes = divmod(round(seconds / 60), 60)
-    return f"{hours} h {minutes:02d} min"
+def _open_jobs(jobs: list[Job], out: Path, force: bool) -> None:
+    """Check every existing job directory against the grid before anything runs."""
+    changed = changed_jobs(jobs, out)
+    if changed and not force:
+        listed = "; ".join(f"{key}: {', '.join(d)}" for key, d in changed.items())
+        raise ExperimentError(
+            f"{len(changed)} job(s) in {out} ran with other settings than the grid's now "
+            f"({listed}); rerun with --force to delete and rerun them, or use another --out"
+        )
+    for job in jobs:
+        folder = out / job.key
+        if job.key in changed:
+            shutil.rmtree(folder)
+        elif folder.exists():
+            results = folder / "results.json"
+            if results.exists() and len(json.loads(results.read_text())["episodes"]) < job.episodes:
+                results.unlink()  # more episodes asked for: the job plays the missing ones
+            atomic_write_bytes(folder / JOB_FILE, json.dumps(job.settings(), indent=1).encode())
 
 
 def grid_status(grid: Grid, out: Path, workers: int | None = None) -> list[str]:
@@ -382,61 +183,47 @@ def grid_status(grid: Grid, out: Path, workers: int | None = None) -> list[str]:
 
 
 def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
-    """Train (p-RHEA) and play one job in `out`; returns and writes `results.json`."""
-    from prhea.checkpoint import load_params
-    from prhea.config import PlannerConfig
-    from prhea.planner import Planner
-    from prhea.play import play_episode, save_trajectory
-    from prhea.prior import LearnedPrior
-    from prhea.sim import make_env, make_forward_model
-    from prhea.train import TrainConfig, Trainer
+    """Train (p-RHEA, PPO) and play one job in `out`, holding its lock; returns and writes
+    `results.json`. The job's settings are written first (`job.json`), so that a rerun of an
+    edited grid can tell a changed job from a finished one."""
+    with locked(out, "job"):
+        return _run_job_locked(job, out, threads)
 
+
+def _run_job_locked(job: Job, out: Path, threads: int) -> dict[str, Any]:
     started = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
-    run_dir = out / "train"
-    if job.algo.kind == "prhea":
-        if (run_dir / "checkpoint.npz").exists():
-            trainer = Trainer.resume(run_dir, threads)
-        else:
-            budget = job.algo.budget.get(job.task, 0)
-            config = TrainConfig(env_id=job.task, seed=job.seed, budget=budget)
-            trainer = Trainer.create(config, run_dir, threads)
-        counters = trainer.run()
-        if counters.sim_steps < trainer.config.total_budget:
-            raise JobInterruptedError(f"{job.key}: training stopped; rerun to resume it")
-    env = make_env(job.task)
-    model = make_forward_model(env, threads)
-    params = None
-    if job.algo.kind == "prhea":
-        params = load_params(run_dir, job.task, model.obs_dim, model.action_dim)
-    config = PlannerConfig(horizon=job.algo.horizon, generations=job.algo.generations)
-    limit = _episode_limit(job, env.spec)
+    atomic_write_bytes(out / JOB_FILE, json.dumps(job.settings(), indent=1).encode())
+    kind = KINDS[job.algo.kind]
+    kind.train(job, out, threads)
+    agent = kind.agent(job, out, threads)
     episodes = []
-    for i in range(job.episodes):
-        # An episode is final once its summary is written (after its trajectory), so an
-        # interrupted job replays only the episodes it had not finished.
-        summary = out / "episodes" / f"episode{i}.json"
-        if summary.exists():
-            episodes.append(json.loads(summary.read_text()))
-            continue
-        # evaluation episodes of different training seeds use different env seeds
-        seed = 10_000 * (job.seed + 1) + i
-        rng = np.random.default_rng(seed)
-        prior = LearnedPrior(params, rng) if params is not None else None
-        episode = play_episode(env, Planner(model, config, rng, prior), seed, limit)
-        episodes.append(episode.summary())
-        save_trajectory(out / "episodes" / f"episode{i}.npz", job.task, episode)
-        atomic_write_bytes(summary, json.dumps(episodes[-1]).encode())
-    model.close()
+    try:
+        limit = job.max_steps or agent.episode_limit
+        for i in range(job.episodes):
+            # An episode is final once its summary is written (after its trajectory), so an
+            # interrupted job replays only the episodes it had not finished; a long one
+            # goes on from its partial file.
+            summary = out / "episodes" / f"episode{i}.json"
+            if summary.exists():
+                episodes.append(json.loads(summary.read_text()))
+                continue
+            # evaluation episodes of different training seeds use different env seeds
+            seed = 10_000 * (job.seed + 1) + i
+            if hasattr(agent, "play_resumable"):
+                partial = out / "episodes" / f"episode{i}.partial.npz"
+                partial.parent.mkdir(parents=True, exist_ok=True)
+                episode = agent.play_resumable(partial, seed, limit)
+            else:
+                episode = agent.play(seed, limit)
+            episodes.append(episode.summary())
+            save_trajectory(out / "episodes" / f"episode{i}.npz", job.task, episode)
+            atomic_write_bytes(summary, json.dumps(episodes[-1]).encode())
+    finally:
+        agent.close()
     scores = np.array([e["return"] for e in episodes])
     result = {
-        "task": job.task,
+        **{k: v for k, v in job.settings().items() if k not in ("algo", "episodes")},
         "algo": job.algo.name,
-        "kind": job.algo.kind,
-        "seed": job.seed,
-        "horizon": job.algo.horizon,
-        "generations": job.algo.generations,
-        "max_steps": job.max_steps,
         "episodes": episodes,
         "mean": float(scores.mean()),
         "std": float(scores.std()),
@@ -472,6 +259,12 @@ def _read_tree(folder: Path) -> dict[str, bytes]:
 
 
 def _write_tree(folder: Path, files: dict[str, bytes]) -> None:
+    """Write the files a (Ray) task returned; each must land inside `folder`."""
+    root = folder.resolve()
+    for name in files:
+        target = (folder / name).resolve()
+        if Path(name).is_absolute() or not target.is_relative_to(root):
+            raise ExperimentError(f"a job returned the file {name!r}, outside its {folder}")
     for name, payload in files.items():
         atomic_write_bytes(folder / name, payload)
 
@@ -495,17 +288,32 @@ def run_experiment(
     workers: int | None = None,
     progress: Callable[[int, int, int, float], None] | None = None,
     ray_address: str | None = None,
+    force: bool = False,
 ) -> list[dict[str, Any]]:
-    """Run every unfinished job of `grid` under `out`, `workers` at a time.
+    """Run every unfinished job of `grid` under `out`, `workers` at a time, holding `out`'s
+    lock. Job directories whose settings differ from the grid's are refused, or with
+    `force` deleted and rerun (`changed_jobs`).
 
     With `ray_address` ("local" for a Ray started here), the jobs are Ray tasks of
     `threads` CPUs each. The unfinished jobs start in order of their estimated work left,
     the largest first, so that the grid does not end with one long job running alone.
     `progress(done, running, total, seconds_left)` is called as jobs start and finish, and
     every `PROGRESS_EVERY_S` between (`TimeLeft` estimates the time left)."""
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "grid.json", json.dumps(asdict(grid), indent=1).encode())
+    with locked(out, "experiment directory"):
+        return _run_experiment_locked(grid, out, workers, progress, ray_address, force)
+
+
+def _run_experiment_locked(
+    grid: Grid,
+    out: Path,
+    workers: int | None,
+    progress: Callable[[int, int, int, float], None] | None,
+    ray_address: str | None,
+    force: bool,
+) -> list[dict[str, Any]]:
     jobs = jobs_of(grid)
+    _open_jobs(jobs, out, force)
+    atomic_write_bytes(out / "grid.json", json.dumps(asdict(grid), indent=1).encode())
     cores = default_threads()
     workers = max(1, min(workers or cores, len(jobs)))
     threads = max(1, cores // workers)
@@ -517,10 +325,11 @@ def run_experiment(
             results[job.key] = json.loads(path.read_text())
         else:
             pending.append(job)
+    pending.sort(key=lambda j: j.algo.priority, reverse=True)
     try:
         time_left: TimeLeft | None = TimeLeft(jobs, out)
         left_at_start = time_left.work()[1]
-        pending.sort(key=lambda j: left_at_start[j.key], reverse=True)
+        pending.sort(key=lambda j: (j.algo.priority, left_at_start[j.key]), reverse=True)
     except Exception:  # a job file it cannot read: the jobs say so themselves, in grid order
         time_left = None
 

@@ -75,6 +75,41 @@ class Episode:
 StepCallback = Callable[[int, float, int, float], None]
 
 
+@dataclass(frozen=True)
+class PartialEpisode:
+    """An episode stopped part way: what it played, and the planner's warm start then."""
+
+    seed: int
+    actions: np.ndarray
+    rewards: np.ndarray
+    sim_steps: int
+    wall_s: float
+    warm_start: np.ndarray | None
+    best: np.ndarray | None
+
+
+class ReplayMismatchError(RuntimeError):
+    """A saved part of an episode does not replay to the rewards it recorded."""
+
+
+def replay_prefix(
+    env: gym.Env, start: PartialEpisode, on_frame: Callable[[], None] | None = None
+) -> None:
+    """Step `env` (just reset with the episode's seed) through `start`'s actions; each
+    reward must equal the recorded one bit for bit, since the env is deterministic."""
+    for step, (action, recorded) in enumerate(zip(start.actions, start.rewards, strict=True)):
+        _, reward, terminated, truncated, _ = env.step(action)
+        if on_frame is not None:
+            on_frame()
+        if float(reward) != float(recorded) or (
+            (terminated or truncated) and step < len(start.actions) - 1
+        ):
+            raise ReplayMismatchError(
+                f"the saved episode (seed {start.seed}) does not replay: step {step} gave "
+                f"reward {reward!r}, saved {recorded!r}; delete the partial episode to replay it"
+            )
+
+
 def play_episode(
     env: gym.Env,
     planner: Planner,
@@ -83,11 +118,17 @@ def play_episode(
     on_step: StepCallback | None = None,
     tolerance: float = REWARD_TOLERANCE,
     on_frame: Callable[[], None] | None = None,
+    start: PartialEpisode | None = None,
+    on_partial: Callable[[PartialEpisode], None] | None = None,
 ) -> Episode:
     """Play one episode from `env.reset(seed=seed)`, planning every step.
 
     `on_step(step, running_return, sim_steps, sim_steps_per_s)` is called after each step;
-    `on_frame()` after the reset and after each step (to record a video).
+    `on_frame()` after the reset and after each step (to record a video). `start` continues
+    an episode saved part way (its actions are replayed in the env, which must give the
+    same rewards, then the planner's warm start is restored; the caller restores the
+    planner's generator); `on_partial(partial)` is called after each step with the
+    episode so far, for the caller to save when it sees fit.
     """
     env.reset(seed=seed)
     planner.reset()
@@ -95,9 +136,14 @@ def play_episode(
         on_frame()
     data = env.unwrapped.data
     actions, rewards = [], []
-    sim_steps = 0
-    started = time.perf_counter()
-    for step in range(max_steps):
+    sim_steps, wall_before = 0, 0.0
+    if start is not None:
+        replay_prefix(env, start, on_frame)
+        actions, rewards = list(start.actions), [float(r) for r in start.rewards]
+        sim_steps, wall_before = start.sim_steps, start.wall_s
+        planner.set_warm_start(start.warm_start, start.best)
+    started = time.perf_counter() - wall_before
+    for step in range(len(actions), max_steps):
         plan = planner.plan(planner.model.capture(data))
         action = plan.actions[0]
         _, reward, terminated, truncated, _ = env.step(action)
@@ -113,6 +159,19 @@ def play_episode(
             on_step(step + 1, float(np.sum(rewards)), sim_steps, sim_steps / max(elapsed, 1e-9))
         if terminated or truncated:
             break
+        if on_partial is not None:
+            warm, best = planner.warm_start()
+            on_partial(
+                PartialEpisode(
+                    seed,
+                    np.array(actions),
+                    np.array(rewards),
+                    sim_steps,
+                    time.perf_counter() - started,
+                    warm,
+                    best,
+                )
+            )
     return Episode(
         seed=seed,
         actions=np.array(actions, dtype=np.float64).reshape(-1, planner.model.action_dim),

@@ -1,0 +1,96 @@
+"""Which PPO library serves prhea's PPO2 column better: Stable-Baselines3 (PyTorch) or SBX
+(its JAX port). Trains PPO with RL Baselines3 Zoo's published Hopper hyperparameters for
+`--steps` env steps on one core and prints env steps per second.
+
+Run once per library, each in a venv that has it:
+    python benchmarks/ppo_library.py --lib sb3 --steps 20000
+    python benchmarks/ppo_library.py --lib sbx --steps 20000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--lib", choices=("sb3", "sbx"), required=True)
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--env", default="Hopper-v5")
+    args = parser.parse_args()
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    if args.lib == "sb3":
+        import torch
+        from stable_baselines3 import PPO
+
+        torch.set_num_threads(1)
+        activation = torch.nn.ReLU
+    else:
+        import flax.linen as nn
+        from sbx import PPO
+
+        activation = nn.relu
+    env = VecNormalize(DummyVecEnv([lambda: gym.make(args.env)]))
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=512,
+        batch_size=32,
+        gamma=0.999,
+        learning_rate=9.80828e-05,
+        ent_coef=0.00229519,
+        clip_range=0.2,
+        n_epochs=5,
+        gae_lambda=0.99,
+        max_grad_norm=0.7,
+        vf_coef=0.835671,
+        policy_kwargs=dict(
+            log_std_init=-2,
+            ortho_init=False,
+            activation_fn=activation,
+            net_arch=dict(pi=[256, 256], vf=[256, 256]),
+        ),
+        seed=0,
+        verbose=0,
+        device="cpu",
+    ) if args.lib == "sb3" else PPO(
+        "MlpPolicy",
+        env,
+        n_steps=512,
+        batch_size=32,
+        gamma=0.999,
+        learning_rate=9.80828e-05,
+        ent_coef=0.00229519,
+        clip_range=0.2,
+        n_epochs=5,
+        gae_lambda=0.99,
+        max_grad_norm=0.7,
+        vf_coef=0.835671,
+        policy_kwargs=dict(
+            log_std_init=-2,
+            ortho_init=False,
+            activation_fn=activation,
+            net_arch=dict(pi=[256, 256], vf=[256, 256]),
+        ),
+        seed=0,
+        verbose=0,
+    )
+    model.learn(1024)  # warm-up: first-call compilation (SBX's jit) and allocations
+    started, cpu = time.perf_counter(), time.process_time()
+    model.learn(args.steps, reset_num_timesteps=False)
+    wall, cpu = time.perf_counter() - started, time.process_time() - cpu
+    print(json.dumps({"lib": args.lib, "env": args.env, "steps": args.steps,
+                      "wall_s": round(wall, 2), "cpu_s": round(cpu, 2),
+                      "steps_per_s": round(args.steps / wall, 1)}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,183 @@
+"""Evaluation episodes: the one place where an episode of a planner is set up and played.
+
+`PlannerAgent` holds what RHEA and p-RHEA need in the real env (the env, its forward
+model, the planner's settings and the prior's weights) and plays episodes: `prhea play`,
+`prhea bench` and the grid's jobs all use it. `play_resumable` plays an evaluation
+episode that survives interruption: every `PARTIAL_EVERY_S` it saves the episode so far
+(actions, rewards, the planner's warm start and generator), and a rerun replays those
+actions in the env and goes on from there, to the same result as an uninterrupted episode.
+An RHEA H=50 episode of Humanoid takes hours.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from prhea.config import PlannerConfig
+from prhea.files import atomic_write_bytes
+from prhea.planner import Planner
+from prhea.play import Episode, PartialEpisode, StepCallback, play_episode
+from prhea.prior import LearnedPrior
+from prhea.sim import make_env, make_forward_model
+
+PARTIAL_EVERY_S = 60.0  # how often a long evaluation episode saves itself
+
+
+class PlannerAgent:
+    """RHEA (no `checkpoint`) or p-RHEA (the weights of a run, a checkpoint file, or
+    "pretrained") on `env_id`, with `config`'s planner; `render` records frames."""
+
+    def __init__(
+        self,
+        env_id: str,
+        config: PlannerConfig,
+        checkpoint: Path | str | None = None,
+        threads: int | None = None,
+        render: bool = False,
+        backend: str = "auto",
+    ) -> None:
+        from prhea.checkpoint import load_params
+
+        self.env_id, self.config = env_id, config
+        self.env = make_env(env_id, **({"render_mode": "rgb_array"} if render else {}))
+        try:
+            self.model = make_forward_model(self.env, threads, backend)
+        except BaseException:
+            self.env.close()
+            raise
+        self.params = None
+        if checkpoint is not None:
+            try:
+                self.params = load_params(
+                    checkpoint, env_id, self.model.obs_dim, self.model.action_dim
+                )
+            except BaseException:
+                self.close()
+                raise
+        self.population_size = self.planner(np.random.default_rng(0)).population_size
+
+    @property
+    def algo(self) -> str:
+        return "rhea" if self.params is None else "prhea"
+
+    @property
+    def episode_limit(self) -> int:
+        spec = self.env.spec
+        return spec.max_episode_steps if spec and spec.max_episode_steps else 1000
+
+    def planner(self, rng: np.random.Generator) -> Planner:
+        """A planner drawing from `rng`, with the prior (drawing from it too) for p-RHEA."""
+        prior = LearnedPrior(self.params, rng) if self.params is not None else None
+        return Planner(self.model, self.config, rng, prior)
+
+    def play(
+        self,
+        seed: int,
+        max_steps: int | None = None,
+        rng_seed: int | None = None,
+        on_step: StepCallback | None = None,
+        on_frame: Callable[[], None] | None = None,
+    ) -> Episode:
+        """One episode from `env.reset(seed=seed)`; the planner draws from a generator
+        seeded with `rng_seed` (default `seed`)."""
+        rng = np.random.default_rng(seed if rng_seed is None else rng_seed)
+        return play_episode(
+            self.env,
+            self.planner(rng),
+            seed,
+            max_steps or self.episode_limit,
+            on_step,
+            on_frame=on_frame,
+        )
+
+    def play_resumable(
+        self,
+        partial_path: Path,
+        seed: int,
+        max_steps: int | None = None,
+        rng_seed: int | None = None,
+        on_step: StepCallback | None = None,
+        every_s: float = PARTIAL_EVERY_S,
+    ) -> Episode:
+        """`play`, saving the episode so far to `partial_path` every `every_s` seconds and
+        continuing from it where it exists (the file is removed once the episode is over)."""
+        rng = np.random.default_rng(seed if rng_seed is None else rng_seed)
+        start = load_partial(partial_path, seed, rng) if partial_path.exists() else None
+        last = [time.perf_counter()]
+
+        def on_partial(partial: PartialEpisode) -> None:
+            if time.perf_counter() - last[0] >= every_s:
+                save_partial(partial_path, partial, rng)
+                last[0] = time.perf_counter()
+
+        episode = play_episode(
+            self.env,
+            self.planner(rng),
+            seed,
+            max_steps or self.episode_limit,
+            on_step,
+            start=start,
+            on_partial=on_partial,
+        )
+        partial_path.unlink(missing_ok=True)
+        return episode
+
+    def close(self) -> None:
+        self.model.close()
+        self.env.close()
+
+    def __enter__(self) -> PlannerAgent:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def save_partial(path: Path, partial: PartialEpisode, rng: np.random.Generator) -> None:
+    """An episode part way, with the generator's state at that point (npz + JSON, no
+    pickle), written atomically."""
+    from prhea.checkpoint import rng_state
+
+    header = {
+        "seed": partial.seed,
+        "sim_steps": partial.sim_steps,
+        "wall_s": partial.wall_s,
+        "rng": rng_state(rng),
+    }
+    arrays = {"actions": partial.actions, "rewards": partial.rewards}
+    for name, value in (("warm_start", partial.warm_start), ("best", partial.best)):
+        arrays[name] = np.zeros(0) if value is None else value
+    buffer = io.BytesIO()
+    np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def load_partial(path: Path, seed: int, rng: np.random.Generator) -> PartialEpisode:
+    """The episode saved at `path`; sets `rng` to its saved state."""
+    from prhea.checkpoint import CheckpointError, restore_rng
+
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            header = json.loads(f["header"].tobytes())
+            arrays = {k: f[k] for k in ("actions", "rewards", "warm_start", "best")}
+        saved_rng = restore_rng(header["rng"])
+    except (OSError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"partial episode {path} is unreadable ({exc}); delete it") from None
+    if header["seed"] != seed:
+        raise CheckpointError(f"partial episode {path} is of seed {header['seed']}, not {seed}")
+    rng.bit_generator.state = saved_rng.bit_generator.state
+    return PartialEpisode(
+        seed=seed,
+        actions=arrays["actions"],
+        rewards=arrays["rewards"],
+        sim_steps=int(header["sim_steps"]),
+        wall_s=float(header["wall_s"]),
+        warm_start=arrays["warm_start"] if arrays["warm_start"].size else None,
+        best=arrays["best"] if arrays["best"].size else None,
+    )

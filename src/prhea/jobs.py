@@ -1,0 +1,83 @@
+"""Job kinds: how a grid's job of each algorithm trains and what then plays its episodes.
+
+A kind has `train(job, folder, threads)` (nothing for RHEA; Algorithm 1 for p-RHEA; PPO's
+1M env steps for PPO), which raises `JobInterruptedError` when a stop signal cut it short,
+and `agent(job, folder, threads)`, which gives an object whose `play(seed, max_steps,
+rng_seed)` plays one evaluation episode (`evaluate.PlannerAgent`, `ppo.PPOAgent`).
+`experiment.run_job` dispatches to `KINDS[job.algo.kind]`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Protocol
+
+from prhea.grid import Job
+
+
+class JobInterruptedError(RuntimeError):
+    """A job's training was stopped (signal) before its budget; a rerun resumes it."""
+
+
+class JobKind(Protocol):
+    def train(self, job: Job, folder: Path, threads: int) -> None: ...
+
+    def agent(self, job: Job, folder: Path, threads: int) -> Any: ...
+
+
+class RHEAKind:
+    """Plain RHEA: no training, CMA-ES (or the grid's optimiser) alone plays."""
+
+    def train(self, job: Job, folder: Path, threads: int) -> None:
+        return None
+
+    def agent(self, job: Job, folder: Path, threads: int):
+        from prhea.evaluate import PlannerAgent
+
+        return PlannerAgent(job.task, job.planner_config(), None, threads)
+
+
+class PRHEAKind:
+    """p-RHEA: Algorithm 1 in `folder/train` (resumed where it stopped), then the planner
+    plays with the trained prior."""
+
+    def train(self, job: Job, folder: Path, threads: int) -> None:
+        from prhea.train import TrainConfig, Trainer
+
+        run_dir = folder / "train"
+        if (run_dir / "checkpoint.npz").exists():
+            trainer = Trainer.resume(run_dir, threads)
+        else:
+            config = TrainConfig(
+                env_id=job.task, seed=job.seed, budget=job.budget, **job.algo.train
+            )
+            trainer = Trainer.create(config, run_dir, threads)
+        counters = trainer.run()
+        if counters.sim_steps < trainer.config.total_budget:
+            raise JobInterruptedError(f"{job.key}: training stopped; rerun to resume it")
+
+    def agent(self, job: Job, folder: Path, threads: int):
+        from prhea.evaluate import PlannerAgent
+
+        return PlannerAgent(job.task, job.planner_config(), folder / "train", threads)
+
+
+class PPOKind:
+    """PPO (Stable-Baselines3, the Zoo's hyperparameters) trained for the job's budget of
+    env steps in `folder/train`, then its deterministic policy plays."""
+
+    def train(self, job: Job, folder: Path, threads: int) -> None:
+        from prhea.ppo import FILENAME, train_ppo
+
+        run_dir = folder / "train"
+        if (run_dir / FILENAME).exists():
+            return
+        train_ppo(job.task, job.seed, job.budget, run_dir, threads)
+
+    def agent(self, job: Job, folder: Path, threads: int):
+        from prhea.ppo import PPOAgent
+
+        return PPOAgent(job.task, folder / "train")
+
+
+KINDS: dict[str, JobKind] = {"rhea": RHEAKind(), "prhea": PRHEAKind(), "ppo": PPOKind()}

@@ -1,0 +1,242 @@
+"""A grid's time left, read off its jobs' files.
+
+Work is counted in seconds of raw MuJoCo on one core: simulator steps times the task's
+measured cost per step (`JobCost`, `JobFiles`, `TimeLeft`). `prhea experiment` shows it in
+its progress bar and `--status`.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from prhea.config import default_budget
+from prhea.grid import Job
+from prhea.optim.cmaes import paper_population_size
+
+
+@dataclass(frozen=True)
+class JobCost:
+    """A job's work in simulator steps, known up front: its training budget, and the bound of
+    one evaluation episode, at full length (limit x NG x NP x H)."""
+
+    training: int
+    episode_bound: int
+    episodes: int
+
+
+@dataclass(frozen=True)
+class JobFiles:
+    """What a job's files show done: training steps, each finished evaluation episode's
+    steps, and the wall seconds the job spent on them."""
+
+    started: bool
+    finished: bool
+    trained: int
+    played: tuple[int, ...]
+    wall_s: float
+
+
+def _episode_limit(job: Job, spec: Any) -> int:
+    """The steps an evaluation episode of `job` may last (`spec`: the env's)."""
+    return job.max_steps or (spec.max_episode_steps if spec else None) or 1000
+
+
+@functools.cache
+def _task_facts(task: str) -> tuple[int, Any, float]:
+    """(action dim, the env's spec, CPU seconds per env step of raw MuJoCo on one core)."""
+    import mujoco
+
+    from prhea.sim.mujoco import make_env
+
+    env = make_env(task)
+    try:
+        model, data, skip = env.unwrapped.model, env.unwrapped.data, env.unwrapped.frame_skip
+        best = math.inf
+        for _ in range(3):  # CPU time, the fastest of three, so that a busy machine counts less
+            env.reset(seed=0)
+            started, steps = time.thread_time(), 0
+            while time.thread_time() - started < 0.005:
+                mujoco.mj_step(model, data, nstep=skip)
+                steps += 1
+            best = min(best, (time.thread_time() - started) / steps)
+        return int(np.prod(env.action_space.shape)), env.spec, best
+    finally:
+        env.close()
+
+
+def job_cost(job: Job, folder: Path | None = None) -> JobCost:
+    """The simulator steps `job` will spend at most: its training budget (the one saved in
+    `folder`'s training run once there is one, which a resumed run keeps) and its episodes
+    (a planner's: limit x NG x NP x H; PPO's: one env step per step). PPO's training counts
+    its env steps like simulator steps, which underrates its network updates' cost."""
+    action_dim, spec, _ = _task_facts(job.task)
+    limit = _episode_limit(job, spec)
+    if job.algo.kind == "ppo":
+        episode_bound = limit
+    else:
+        config = job.planner_config()
+        population = config.population_size or paper_population_size(config.horizon * action_dim)
+        episode_bound = limit * config.generations * population * config.horizon
+    training = 0
+    if job.budget:
+        saved = saved_budget(folder) if folder is not None else None
+        training = saved or job.budget
+    return JobCost(training, episode_bound, job.episodes)
+
+
+def saved_budget(folder: Path) -> int | None:
+    """The training budget a job's run saved (a resumed run keeps it), None before it has
+    one."""
+    path = folder / "train" / "config.json"
+    if not path.exists():
+        return None
+    config = json.loads(path.read_text())["config"]
+    return int(config["budget"]) or default_budget(config["env_id"])
+
+
+def read_job_files(folder: Path) -> JobFiles:
+    """A job folder's progress; a folder that does not exist yet shows nothing done."""
+    trained, training_s = training_progress(folder / "train")
+    results = folder / "results.json"
+    if results.exists():
+        episodes = json.loads(results.read_text())["episodes"]
+    else:
+        paths = sorted((folder / "episodes").glob("episode*.json"))
+        episodes = [json.loads(path.read_text()) for path in paths]
+    if episodes:  # evaluation starts once training is over, after its last progress row
+        trained = max(trained, saved_budget(folder) or 0)
+    return JobFiles(
+        (folder / "train" / "config.json").exists() or bool(episodes) or results.exists(),
+        results.exists(),
+        trained,
+        tuple(int(e["sim_steps"]) for e in episodes),
+        training_s + sum(float(e.get("wall_s", 0.0)) for e in episodes),
+    )
+
+
+def training_progress(run_dir: Path) -> tuple[int, float]:
+    """(simulator steps, wall seconds) of a training run's last whole progress row; zeros
+    before its first."""
+    try:
+        with open(run_dir / "progress.csv", "rb") as f:
+            header = f.readline().decode(errors="replace").strip().split(",")
+            f.seek(0, 2)
+            f.seek(max(0, f.tell() - 4096))
+            tail = f.read().decode(errors="replace")
+    except OSError:
+        return 0, 0.0
+    if "sim_steps" not in header or "wall_s" not in header:
+        return 0, 0.0
+    steps_at, wall_at = header.index("sim_steps"), header.index("wall_s")
+    for row in reversed(tail.split("\n")[:-1]):  # after the last newline: a row being written
+        fields = row.split(",")
+        try:
+            return int(fields[steps_at]), float(fields[wall_at])
+        except (ValueError, IndexError):  # the header, or a piece cut by the 4 KiB window
+            continue
+    return 0, 0.0
+
+
+JobRow = tuple[Job, JobFiles, float]  # a job, its files, its unplayed episodes' expected steps
+
+
+class TimeLeft:
+    """A grid's time left, from its jobs' files.
+
+    Work is counted in seconds of raw MuJoCo on one core: simulator steps times the task's
+    measured cost per step, so that a Humanoid step weighs more than a Swimmer step. An
+    evaluation episode not yet played is expected to cost what the finished episodes of the
+    same task and algorithm cost on average (Hopper's RHEA episodes end early), else its
+    full-length bound. The speed is the work the jobs' files record per second of their wall
+    time, one job at a time; it is steadier than the rate of the last minutes, which moves in
+    steps of whole training or evaluation episodes. The time left is the work left at that
+    speed on each of `slots` workers, but no less than the largest job's work left on one,
+    which is how a grid ends."""
+
+    def __init__(self, jobs: list[Job], out: Path) -> None:
+        self.jobs, self.out = jobs, out
+        self.costs = {job.key: job_cost(job, out / job.key) for job in jobs}
+        self.step_seconds = {job.task: _task_facts(job.task)[2] for job in jobs}
+        self._finished: dict[str, JobFiles] = {}
+
+    def files(self, job: Job) -> JobFiles:
+        if job.key in self._finished:
+            return self._finished[job.key]
+        files = read_job_files(self.out / job.key)
+        if files.finished:
+            self._finished[job.key] = files
+        return files
+
+    def work(self, rows: list[JobRow] | None = None) -> tuple[float, dict[str, float]]:
+        """(work done, each job's work left), in seconds of raw MuJoCo on one core, from
+        `rows` (`jobs_files()`, read now if not given)."""
+        done, left = 0.0, {}
+        for job, files, per_episode in rows if rows is not None else self.jobs_files():
+            cost, weight = self.costs[job.key], self.step_seconds[job.task]
+            trained = min(files.trained, cost.training)
+            done += weight * (trained + sum(files.played))
+            episodes_left = max(0, cost.episodes - len(files.played))
+            left[job.key] = (
+                0.0
+                if files.finished
+                else weight * (cost.training - trained + episodes_left * per_episode)
+            )
+        return done, left
+
+    def jobs_files(self) -> list[JobRow]:
+        """Each job, its files, and the steps its unplayed episodes are expected to cost."""
+        files = {job.key: self.files(job) for job in self.jobs}
+        played: dict[tuple[str, str], list[int]] = {}
+        for job in self.jobs:
+            played.setdefault((job.task, job.algo.name), []).extend(files[job.key].played)
+        rows = []
+        for job in self.jobs:
+            seen = played[(job.task, job.algo.name)]
+            per_episode = float(np.mean(seen)) if seen else self.costs[job.key].episode_bound
+            rows.append((job, files[job.key], per_episode))
+        return rows
+
+    def recorded_speed(self, rows: list[JobRow] | None = None) -> float | None:
+        """Work per wall second of one job, over all the work the files record."""
+        rows = rows if rows is not None else self.jobs_files()
+        done, _ = self.work(rows)
+        wall = sum(files.wall_s for _, files, _ in rows)
+        return done / wall if wall > 0 else None
+
+    def seconds(self, slots: int) -> float:
+        """The estimated time left on `slots` workers; NaN before the files record any work."""
+        rows = self.jobs_files()
+        _, left = self.work(rows)
+        speed = self.recorded_speed(rows)
+        return time_left_at(left, speed * slots if speed else math.nan, slots)
+
+
+def time_left_at(left: dict[str, float], rate: float, slots: int) -> float:
+    """Seconds to do each job's work `left` at `rate` (work per second, over `slots`
+    workers): no less than the largest job on one worker, which is how a grid ends."""
+    if not any(left.values()):
+        return 0.0
+    if not rate > 0:
+        return math.nan
+    return max(sum(left.values()) / rate, max(left.values()) * slots / rate)
+
+
+def duration_text(seconds: float) -> str:
+    """A time as a person reads it: 40 s, 25 min, 3 h 05 min; "?" for NaN."""
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = max(seconds, 0.0)
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    hours, minutes = divmod(round(seconds / 60), 60)
+    return f"{hours} h {minutes:02d} min"

@@ -1,0 +1,252 @@
+"""Grid files are parsed strictly; edited grids, second writers and stray files are refused."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from prhea.experiment import (
+    ExperimentError,
+    _write_tree,
+    changed_jobs,
+    jobs_of,
+    load_grid,
+    run_experiment,
+)
+from prhea.locks import DirectoryLock, LockedError
+
+HEAD = "tasks = ['Hopper-v5']\nseeds = [0]\n"
+RHEA = "[[algos]]\nname = 'r'\nalgo = 'rhea'\n"
+
+
+def run_cli(*args, **kwargs):
+    return subprocess.run(
+        [sys.executable, "-m", "prhea.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        **kwargs,
+    )
+
+
+def write(tmp_path, text, name="grid.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("content", "needle"),
+    [
+        (HEAD + RHEA + "horizn = 5\n", "unknown key 'horizn'"),
+        (HEAD + "epsiodes = 3\n" + RHEA, "unknown key 'epsiodes'"),
+        ("tasks = 'Hopper-v5'\nseeds = [0]\n" + RHEA, "tasks must be a non-empty list"),
+        (HEAD + RHEA + "horizon = 2.9\n", "horizon must be an integer, got 2.9"),
+        (HEAD + RHEA + "horizon = true\n", "horizon must be an integer"),
+        (HEAD + "[[algos]]\nname = '../../../escape'\nalgo = 'rhea'\n", "not a safe directory"),
+        ("tasks = ['../Hopper-v5']\nseeds = [0]\n" + RHEA, "not a safe directory"),
+        ("tasks = ['Hopper-v5']\nseeds = [-1]\n" + RHEA, "seeds must be in [0, 2147483647]"),
+        ("tasks = ['Hopper-v5']\nseeds = [4294967296]\n" + RHEA, "seeds must be in"),
+        (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\nbudget = 0\n", "budget must be >= 1"),
+        (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\nbudget = -5\n", "budget must be >= 1"),
+        (HEAD + "max_steps = 0\n" + RHEA, "max_steps must be >= 1"),
+        (HEAD + "episodes = 0\n" + RHEA, "episodes must be >= 1"),
+        (HEAD + RHEA + "budget = 100\n", "rhea does not train"),
+        (HEAD + RHEA + "episodes = { 'Walker2d-v5' = 2 }\n", "not one of its tasks"),
+        (HEAD + RHEA + "tasks = ['Ant-v5']\n", "are not the grid's tasks"),
+        (HEAD + RHEA + "planner = { gama = 0.9 }\n", "unknown setting 'gama'"),
+        (HEAD + RHEA + "planner = { gamma = 'x' }\n", "planner.gamma must be float"),
+        (HEAD + RHEA + "planner = { gamma = 2.0 }\n", "gamma must be in (0, 1]"),
+        (HEAD + RHEA + "planner = { horizon = 5 }\n", "set horizon on the algorithm"),
+        (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { seed = 3 }\n", "job's own"),
+        (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { batch = 3 }\n", "unknown"),
+        (HEAD + "[[algos]]\nname = 'p'\nalgo = 'ppo'\nhorizon = 5\n", "a ppo algorithm has none"),
+        (HEAD + RHEA + RHEA, "algo name listed twice: r"),
+    ],
+)
+def test_bad_grids_are_refused(tmp_path, content, needle):
+    with pytest.raises(ExperimentError) as info:
+        load_grid(write(tmp_path, content))
+    assert needle in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("content", "needle"),
+    [
+        (HEAD + RHEA + "horizn = 5\n", "unknown key 'horizn'"),
+        (HEAD + "[[algos]]\nname = '../../../escape'\nalgo = 'rhea'\n", "not a safe directory"),
+        (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\nbudget = 0\n", "budget must be >= 1"),
+    ],
+)
+def test_the_cli_refuses_a_bad_grid_in_one_line_before_any_work(tmp_path, content, needle):
+    path = write(tmp_path, content)
+    result = run_cli("experiment", str(path), "--out", str(tmp_path / "out"))
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert needle in result.stderr
+    assert not (tmp_path / "out").exists() and not (tmp_path.parent / "escape").exists()
+
+
+def test_per_task_seeds_episodes_and_budgets_resolve_into_jobs(tmp_path):
+    path = write(
+        tmp_path,
+        "tasks = ['Hopper-v5', 'Ant-v5']\nseeds = [0, 1]\nepisodes = 4\n"
+        "[[algos]]\nname = 'p'\nalgo = 'prhea'\nseeds = { 'Ant-v5' = [7] }\n"
+        "episodes = { '*' = 2, 'Ant-v5' = 1 }\nbudget = { 'Hopper-v5' = 1000 }\n"
+        "[[algos]]\nname = 'ppo'\nalgo = 'ppo'\ntasks = ['Hopper-v5']\n",
+    )
+    jobs = {job.key: job for job in jobs_of(load_grid(path))}
+    assert sorted(jobs) == [
+        "Ant-v5/p/seed7",
+        "Hopper-v5/p/seed0",
+        "Hopper-v5/p/seed1",
+        "Hopper-v5/ppo/seed0",
+        "Hopper-v5/ppo/seed1",
+    ]
+    assert jobs["Ant-v5/p/seed7"].episodes == 1 and jobs["Hopper-v5/p/seed0"].episodes == 2
+    assert jobs["Hopper-v5/ppo/seed0"].episodes == 4  # the grid's
+    assert jobs["Hopper-v5/p/seed1"].budget == 1000
+    assert jobs["Ant-v5/p/seed7"].budget == 50_000_000  # the paper's
+    assert jobs["Hopper-v5/ppo/seed0"].budget == 1_000_000  # the paper's PPO2 column
+
+
+def test_an_edited_grid_is_refused_and_force_reruns_the_changed_jobs(tmp_path):
+    grid = HEAD + "episodes = 1\nmax_steps = 3\n[[algos]]\nname = 'r'\nalgo = 'rhea'\n"
+    first = write(tmp_path, grid + "horizon = 3\ngenerations = 1\n", "a.toml")
+    out = tmp_path / "exp"
+    run_experiment(load_grid(first), out, workers=1)
+    results = out / "Hopper-v5/r/seed0/results.json"
+    before = json.loads(results.read_text())
+    edited = write(tmp_path, grid + "horizon = 4\ngenerations = 1\n", "b.toml")
+    assert changed_jobs(jobs_of(load_grid(edited)), out) == {
+        "Hopper-v5/r/seed0": ["horizon 3 -> 4"]
+    }
+    result = run_cli("experiment", str(edited), "--out", str(out), "--no-progress")
+    assert result.returncode == 2
+    assert "Hopper-v5/r/seed0: horizon 3 -> 4" in result.stderr and "--force" in result.stderr
+    assert json.loads(results.read_text()) == before  # the old results stay as they were
+    assert json.loads((out / "grid.json").read_text())["algos"][0]["horizon"] == 3
+    forced = run_cli("experiment", str(edited), "--out", str(out), "--no-progress", "--force")
+    assert forced.returncode == 0, forced.stderr
+    assert json.loads(results.read_text())["horizon"] == 4
+
+
+def test_more_episodes_play_only_the_missing_ones(tmp_path):
+    grid = HEAD + "max_steps = 3\n[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 3\n"
+    out = tmp_path / "exp"
+    run_experiment(load_grid(write(tmp_path, grid + "episodes = 1\n", "a.toml")), out)
+    first = out / "Hopper-v5/r/seed0/episodes/episode0.json"
+    stamp = first.stat().st_mtime_ns
+    run_experiment(load_grid(write(tmp_path, grid + "episodes = 2\n", "b.toml")), out)
+    results = json.loads((out / "Hopper-v5/r/seed0/results.json").read_text())
+    assert len(results["episodes"]) == 2 and first.stat().st_mtime_ns == stamp
+    assert json.loads((out / "Hopper-v5/r/seed0/job.json").read_text())["episodes"] == 2
+
+
+def test_a_second_writer_is_refused_naming_the_holder(tmp_path):
+    lock = DirectoryLock(tmp_path / "run", "run directory")
+    with pytest.raises(LockedError, match=f"in use by process {os.getpid()}"):
+        DirectoryLock(tmp_path / "run", "run directory")
+    lock.release()
+    DirectoryLock(tmp_path / "run", "run directory").release()  # free again
+
+
+def test_two_trainings_on_one_run_directory(tmp_path):
+    out = tmp_path / "run"
+    args = ["train", "InvertedPendulum-v5", "--budget", "400000", "--out", str(out)]
+    first = subprocess.Popen(
+        [sys.executable, "-m", "prhea.cli", *args, "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "progress.csv").exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert (out / "progress.csv").exists()
+        config = (out / "config.json").read_bytes()
+        second = run_cli(*args, "--no-progress", "--seed", "5")
+        assert second.returncode == 2
+        assert f"in use by process {first.pid}" in second.stderr
+        assert len(second.stderr.strip().splitlines()) == 1
+        resumed = run_cli("train", "--resume", str(out), "--no-progress")
+        assert resumed.returncode == 2 and f"in use by process {first.pid}" in resumed.stderr
+        assert (out / "config.json").read_bytes() == config
+    finally:
+        first.terminate()
+        first.communicate(timeout=120)
+    assert first.returncode == 0
+    rows = (out / "progress.csv").read_text().splitlines()[1:]
+    assert [int(r.split(",")[4]) for r in rows] == list(range(1, len(rows) + 1))
+
+
+def test_two_experiments_on_one_directory(tmp_path):
+    out = tmp_path / "exp"
+    lock = DirectoryLock(out, "experiment directory")
+    try:
+        grid = write(tmp_path, HEAD + "max_steps = 2\nepisodes = 1\n" + RHEA + "horizon = 2\n")
+        result = run_cli("experiment", str(grid), "--out", str(out), "--no-progress")
+        assert result.returncode == 2
+        assert f"experiment directory {out} is in use by process {os.getpid()}" in result.stderr
+        assert not (out / "Hopper-v5").exists()
+    finally:
+        lock.release()
+
+
+def test_files_returned_by_a_ray_task_stay_in_their_job_directory(tmp_path):
+    job = tmp_path / "exp" / "Hopper-v5" / "r" / "seed0"
+    for name in ("../../../../escape.txt", "/etc/passwd-copy", "episodes/../../seed1/x"):
+        with pytest.raises(ExperimentError, match="outside"):
+            _write_tree(job, {name: b"x"})
+    assert not (tmp_path / "escape.txt").exists()
+    _write_tree(job, {"episodes/episode0.json": b"{}"})
+    assert (job / "episodes" / "episode0.json").read_bytes() == b"{}"
+
+
+def _stop_at(stop_step):
+    def on_step(step, *_):
+        if step == stop_step:
+            raise KeyboardInterrupt
+
+    return on_step
+
+
+def test_an_interrupted_long_episode_goes_on_to_the_same_result(tmp_path):
+    from prhea.config import PlannerConfig
+    from prhea.evaluate import PlannerAgent
+
+    config = PlannerConfig(horizon=4, generations=2)
+    with PlannerAgent("Hopper-v5", config, threads=1) as agent:
+        whole = agent.play(seed=3, max_steps=12, rng_seed=7)
+        partial = tmp_path / "episode0.partial.npz"
+        with pytest.raises(KeyboardInterrupt):  # saves after every step (every_s=0)
+            agent.play_resumable(partial, 3, 12, rng_seed=7, on_step=_stop_at(6), every_s=0)
+        with np.load(partial) as saved:
+            assert len(saved["actions"]) == 5  # the steps before the interrupted one
+        resumed = agent.play_resumable(partial, 3, 12, rng_seed=7, every_s=0)
+    assert not partial.exists()
+    np.testing.assert_array_equal(resumed.actions, whole.actions)
+    np.testing.assert_array_equal(resumed.rewards, whole.rewards)
+    assert resumed.sim_steps == whole.sim_steps
+
+
+def test_a_partial_episode_that_does_not_replay_is_refused(tmp_path):
+    from prhea.config import PlannerConfig
+    from prhea.evaluate import PlannerAgent, load_partial, save_partial
+    from prhea.play import ReplayMismatchError
+
+    partial = tmp_path / "episode0.partial.npz"
+    with PlannerAgent("Hopper-v5", PlannerConfig(horizon=3, generations=1), threads=1) as agent:
+        with pytest.raises(KeyboardInterrupt):
+            agent.play_resumable(partial, 3, 6, every_s=0, on_step=_stop_at(4))
+        rng = np.random.default_rng(0)
+        saved = load_partial(partial, 3, rng)
+        tampered = type(saved)(**{**saved.__dict__, "rewards": saved.rewards + 1e-12})
+        save_partial(partial, tampered, rng)
+        with pytest.raises(ReplayMismatchError, match="does not replay"):
+            agent.play_resumable(partial, 3, 6)
