@@ -30,6 +30,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from gymnasium.wrappers import TimeLimit
 
 from prhea import checkpoint
 from prhea.buffer import ReplayBuffer
@@ -40,8 +41,7 @@ from prhea.nets import LearnConfig, init_params
 from prhea.planner import Planner
 from prhea.play import check_reward
 from prhea.prior import LearnedPrior
-from prhea.sim import SimState, make_env, make_forward_model
-from prhea.sim.envcopy import EnvCopyModel
+from prhea.sim import make_env, make_forward_model
 from prhea.stopping import handling
 
 CURVE_EVERY_S = 30.0  # redraw curve.png at most this often (and when the run stops)
@@ -251,12 +251,6 @@ class Trainer:
                 stacklevel=2,
             )
         trainer = cls(config, run_dir, threads, learner)
-        if isinstance(trainer.model, EnvCopyModel):
-            trainer.close()
-            raise checkpoint.CheckpointError(
-                f"{config.env_id} is not one of the 8 native tasks: its env state cannot be "
-                "restored exactly, so its runs cannot be resumed"
-            )
         checkpoint.check_task(header, config.env_id, trainer.obs_dim, trainer.action_dim)
         trainer._load_state(header, arrays)
         if budget is not None:  # the next plain --resume keeps the new budget
@@ -410,9 +404,7 @@ class Trainer:
         arrays.update({f"opt/{i:03d}": leaf for i, leaf in enumerate(leaves)})
         arrays.update(self.buffer.state())
         arrays.update({f"planner/{k}": v for k, v in self.planner.state_arrays().items()})
-        arrays["env/physics"] = state.physics
-        arrays["env/warmstart"] = state.warmstart
-        arrays.update({f"env/record/{k}": np.asarray(v) for k, v in state.record.items()})
+        arrays.update({f"env/{k}": v for k, v in self.model.state_arrays(state).items()})
         header = {
             "kind": "training",
             "env_id": self.config.env_id,
@@ -452,15 +444,13 @@ class Trainer:
             ).bit_generator.state
             planner = {k[8:]: v for k, v in arrays.items() if k.startswith("planner/")}
             self.planner.load_state_arrays(planner)
-            record = {
-                k.removeprefix("env/record/"): v
-                for k, v in arrays.items()
-                if k.startswith("env/record/")
-            }
-            state = SimState(arrays["env/physics"], arrays["env/warmstart"], record)
+            state = self.model.state_from_arrays(
+                {k.removeprefix("env/"): v for k, v in arrays.items() if k.startswith("env/")}
+            )
             # reset with the episode's seed (the wrappers need a reset), then restore its state
             self.env.reset(seed=self.config.seed + self.counters.episodes)
             self.model.restore(self.env.unwrapped.data, state)
+            _restore_time_limit(self.env, self.counters.episode_length)
             rows = int(header["progress_rows"])
         except (KeyError, ValueError, TypeError) as exc:
             if isinstance(exc, checkpoint.CheckpointError):
@@ -470,6 +460,16 @@ class Trainer:
             ) from None
         self.prior.update(self.learner.params)
         _truncate_progress(self.run_dir / "progress.csv", rows)
+
+
+def _restore_time_limit(env: Any, steps: int) -> None:
+    """Set the step count of the env's TimeLimit wrapper, the env's own counter, to the steps
+    of the episode so far, as it was when the checkpoint was written. (Training ends its
+    episodes itself, at `max_episode_steps`, so the count changes no result.)"""
+    while env is not None:
+        if isinstance(env, TimeLimit):
+            env._elapsed_steps = steps
+        env = getattr(env, "env", None)
 
 
 def _truncate_progress(path: Path, rows: int) -> None:

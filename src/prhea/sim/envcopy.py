@@ -3,6 +3,14 @@
 Each thread owns a deep copy of the env; a sequence restores the start state into it with
 `mj_copyData` and calls the env's own `step`, so any reward, termination and observation
 (custom XML or class) is the env's own.
+
+A captured state is a whole copy of the env's MjData: an env's `step` may read any quantity
+MuJoCo derived in the step before (Reacher's reward reads body positions, `xpos`, computed
+before the last integration), which the full physics state does not hold. A checkpoint keeps
+every MjData array whose size the model fixes (`data/<name>`), which is all that `mj_step`
+and a Python `step` can read before simulating; the constraint arrays, sized per step, are
+recomputed by `mj_step`. Attributes of an env class of its own (counters kept in Python) are
+not part of the state.
 """
 
 from __future__ import annotations
@@ -16,8 +24,22 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from prhea.sim.mujoco import ForwardModel, SimState, run_workers
+from prhea.sim.mujoco import FULLPHYSICS, ForwardModel, SimState, run_workers
 from prhea.sim.tasks import Record, Task
+
+
+def _fixed_size_fields(model: Any) -> tuple[str, ...]:
+    """The MjData arrays whose size the model fixes: those a fresh MjData already has. (The
+    ones sized per step, the contacts' and constraints', are empty in a fresh MjData.)"""
+    fresh = mujoco.MjData(model)
+    names = []
+    for name in dir(fresh):
+        if name.startswith("_"):
+            continue
+        value = getattr(fresh, name, None)
+        if isinstance(value, np.ndarray) and value.size and value.dtype.kind in "fiub":
+            names.append(name)
+    return tuple(names)
 
 
 class _GenericTask(Task):
@@ -43,6 +65,31 @@ class EnvCopyModel(ForwardModel):
         super().__init__(env, _GenericTask(env.unwrapped), threads)
         self._envs = [copy.deepcopy(self.env) for _ in range(self.threads)]
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._data_fields = _fixed_size_fields(self.model)
+
+    def restore(self, data: Any, state: SimState) -> None:
+        """Put a captured state back into an env's MjData: the whole MjData copy."""
+        if state.snapshot is None:
+            raise ValueError("an env-copy state needs its MjData snapshot")
+        mujoco.mj_copyData(data, self.model, state.snapshot)
+
+    def state_arrays(self, state: SimState) -> dict[str, np.ndarray]:
+        arrays = super().state_arrays(state)
+        for name in self._data_fields:
+            arrays[f"data/{name}"] = np.array(getattr(state.snapshot, name))
+        return arrays
+
+    def state_from_arrays(self, arrays: dict[str, np.ndarray]) -> SimState:
+        base = super().state_from_arrays(arrays)
+        snapshot = mujoco.MjData(self.model)
+        mujoco.mj_setState(self.model, snapshot, base.physics, FULLPHYSICS)
+        for name in self._data_fields:
+            target, saved = getattr(snapshot, name), arrays[f"data/{name}"]
+            if saved.shape != target.shape or saved.dtype != target.dtype:
+                raise ValueError(f"data/{name} has shape {saved.shape}, this model {target.shape}")
+            target[...] = saved
+        snapshot.qacc_warmstart[:] = base.warmstart
+        return SimState(base.physics, base.warmstart, base.record, snapshot)
 
     def capture(self, data: Any) -> SimState:
         base = super().capture(data)

@@ -182,6 +182,20 @@ class ForwardModel:
     def observation(self, state: SimState) -> np.ndarray:
         return self.task.observation(state.record)
 
+    def state_arrays(self, state: SimState) -> dict[str, np.ndarray]:
+        """Named arrays that hold `state` whole, for a checkpoint (`state_from_arrays` reads
+        them back): `physics`, `warmstart` and `record/<name>`."""
+        arrays = {"physics": state.physics, "warmstart": state.warmstart}
+        arrays.update({f"record/{k}": np.asarray(v) for k, v in state.record.items()})
+        return arrays
+
+    def state_from_arrays(self, arrays: dict[str, np.ndarray]) -> SimState:
+        """The state that `state_arrays` wrote (KeyError where one is missing)."""
+        record = {
+            k.removeprefix("record/"): v for k, v in arrays.items() if k.startswith("record/")
+        }
+        return SimState(arrays["physics"], arrays["warmstart"], record)
+
     # -- simulation --------------------------------------------------------------------------
     def simulate(self, start: SimState, actions: np.ndarray, record_obs: bool = False) -> Rollout:
         """Roll out open-loop action sequences `actions` (N, H, action_dim) from `start`."""
