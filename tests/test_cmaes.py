@@ -3,7 +3,24 @@
 import numpy as np
 import pytest
 
-from prhea.optim.cmaes import CMAES, PyCMA, paper_population_size
+from prhea.optim import CMAES, Problem, PyCMA, paper_population_size
+
+
+class Run:
+    """One run of an optimiser through its explicit-state interface."""
+
+    def __init__(self, cls, low, high, rng, population_size=None):
+        self.optimizer, self.rng = cls(), rng
+        size = population_size or paper_population_size(len(low))
+        self.state = self.optimizer.init(Problem(low, high, size), {})
+        self.population_size = size
+
+    def ask(self, injected=None):
+        x, self.state = self.optimizer.ask(self.state, self.rng, injected)
+        return x
+
+    def tell(self, x, f):
+        self.state = self.optimizer.tell(self.state, x, f)
 
 
 def test_paper_population_sizes():
@@ -14,13 +31,15 @@ def test_paper_population_sizes():
 @pytest.mark.parametrize("cls", [CMAES, PyCMA])
 def test_settings_and_bounds(cls):
     low, high = -np.ones(12), 2 * np.ones(12)
-    es = cls(low, high, np.random.default_rng(0))
+    es = Run(cls, low, high, np.random.default_rng(0))
     assert es.population_size == paper_population_size(12)
     x = es.ask()
     assert x.shape == (es.population_size, 12)
     assert np.all(x >= low) and np.all(x <= high)
     # mean at the middle of the box, sigma0 = 0.3 x range: the sample spread says so
-    samples = np.concatenate([cls(low, high, np.random.default_rng(s)).ask() for s in range(40)])
+    samples = np.concatenate(
+        [Run(cls, low, high, np.random.default_rng(s)).ask() for s in range(40)]
+    )
     assert abs(samples.mean() - 0.5) < 0.05
     inner = samples[(samples > low[0]) & (samples < high[0])]
     # N(0.5, 0.9^2) truncated to [-1, 2] (+-1.667 sigma) has std 0.717
@@ -29,7 +48,7 @@ def test_settings_and_bounds(cls):
 
 @pytest.mark.parametrize("cls", [CMAES, PyCMA])
 def test_injected_solutions_are_verbatim(cls):
-    es = cls(-np.ones(6), np.ones(6), np.random.default_rng(0))
+    es = Run(cls, -np.ones(6), np.ones(6), np.random.default_rng(0))
     injected = np.array([[0.9, -0.9, 0.5, 0.1, -0.2, 1.0]])
     x = es.ask(injected)
     np.testing.assert_array_equal(x[0], injected[0])
@@ -39,8 +58,8 @@ def test_injected_solutions_are_verbatim(cls):
 def test_randomness_comes_from_the_generator_only(cls):
     np.random.seed(123)
     before = np.random.get_state()[1].copy()
-    a = cls(-np.ones(5), np.ones(5), np.random.default_rng(9)).ask()
-    b = cls(-np.ones(5), np.ones(5), np.random.default_rng(9)).ask()
+    a = Run(cls, -np.ones(5), np.ones(5), np.random.default_rng(9)).ask()
+    b = Run(cls, -np.ones(5), np.ones(5), np.random.default_rng(9)).ask()
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(np.random.get_state()[1], before)
 
@@ -49,7 +68,7 @@ def test_randomness_comes_from_the_generator_only(cls):
 def test_maximises_a_shifted_sphere(cls):
     dim = 20
     target = np.linspace(-0.5, 0.5, dim)
-    es = cls(-np.ones(dim), np.ones(dim), np.random.default_rng(0))
+    es = Run(cls, -np.ones(dim), np.ones(dim), np.random.default_rng(0))
     best = -np.inf
     for _ in range(150):
         x = es.ask()
@@ -65,7 +84,7 @@ def test_own_cmaes_keeps_up_with_pycma_in_a_planner_budget():
     scales = 10 ** np.linspace(0, 2, dim)
 
     def run(cls, seed):
-        es = cls(-np.ones(dim), np.ones(dim), np.random.default_rng(seed))
+        es = Run(cls, -np.ones(dim), np.ones(dim), np.random.default_rng(seed))
         best = -np.inf
         for _ in range(20):
             x = es.ask()
@@ -80,9 +99,17 @@ def test_own_cmaes_keeps_up_with_pycma_in_a_planner_budget():
 
 
 def test_nan_fitness_counts_as_worst():
-    es = CMAES(-np.ones(4), np.ones(4), np.random.default_rng(0))
-    x = es.ask()
-    f = -np.sum(x**2, axis=1)
-    f[0] = np.nan
-    es.tell(x, f)
-    assert np.all(np.isfinite(es.mean))
+    """A NaN ranks below every number: the update is the one where it is -inf, not the one
+    where it is the best."""
+
+    def mean_after(first):
+        es = Run(CMAES, -np.ones(4), np.ones(4), np.random.default_rng(0))
+        x = es.ask()
+        f = -np.sum(x**2, axis=1)
+        f[0] = first
+        es.tell(x, f)
+        return es.state.mean
+
+    nan = mean_after(np.nan)
+    np.testing.assert_array_equal(nan, mean_after(-np.inf))
+    assert not np.array_equal(nan, mean_after(np.inf))

@@ -4,9 +4,23 @@ import numpy as np
 import pytest
 
 from prhea.config import PlannerConfig
+from prhea.optim import OPTIMIZERS
 from prhea.planner import Planner
 from prhea.play import play_episode
 from prhea.sim import SimState, make_env, make_forward_model
+
+# every optimiser over per-step actions, and some over knots
+SETTINGS = [{"optimizer": name} for name in OPTIMIZERS] + [
+    {"optimizer": "cmaes", "knots": 3, "interpolation": "linear"},
+    {"optimizer": "icem", "knots": 4, "interpolation": "cubic"},
+    {"optimizer": "mppi", "knots": 5},
+    {"optimizer": "ps", "knots": 2, "interpolation": "linear"},
+]
+SETTING_IDS = ["-".join(str(v) for v in s.values()) for s in SETTINGS]
+every_setting = pytest.mark.parametrize("settings", SETTINGS, ids=SETTING_IDS)
+every_optimizer = pytest.mark.parametrize(
+    "settings", SETTINGS[: len(OPTIMIZERS)], ids=list(OPTIMIZERS)
+)
 
 
 def hopper(threads=2):
@@ -14,9 +28,10 @@ def hopper(threads=2):
     return env, make_forward_model(env, threads)
 
 
-def test_same_seed_same_actions_and_different_seed_different_actions():
+@every_setting
+def test_same_seed_same_actions_and_different_seed_different_actions(settings):
     env, model = hopper()
-    config = PlannerConfig(horizon=8, generations=3)
+    config = PlannerConfig(horizon=8, generations=3, **settings)
     runs = []
     for seed in (7, 7, 8):
         episode = play_episode(env, Planner(model, config, np.random.default_rng(seed)), 0, 15)
@@ -25,20 +40,24 @@ def test_same_seed_same_actions_and_different_seed_different_actions():
     assert not np.array_equal(runs[0], runs[2])
 
 
-def test_thread_count_does_not_change_the_plan():
+@every_setting
+def test_thread_count_does_not_change_the_plan(settings):
     plans = []
+    config = PlannerConfig(horizon=10, generations=3, **settings)
     for threads in (1, 2):
         env, model = hopper(threads)
         env.reset(seed=0)
-        planner = Planner(model, PlannerConfig(horizon=10, generations=3), np.random.default_rng(1))
+        planner = Planner(model, config, np.random.default_rng(1))
         plans.append(planner.plan(model.capture(env.unwrapped.data)).actions)
     np.testing.assert_array_equal(plans[0], plans[1])
 
 
-def test_planner_beats_random_actions_on_a_short_hopper_episode():
+@every_setting
+def test_planner_beats_random_actions_on_a_short_hopper_episode(settings):
     env, model = hopper()
     steps = 40
-    planner = Planner(model, PlannerConfig(horizon=10, generations=4), np.random.default_rng(0))
+    config = PlannerConfig(horizon=10, generations=4, **settings)
+    planner = Planner(model, config, np.random.default_rng(0))
     planned = play_episode(env, planner, seed=0, max_steps=steps).score
     rng = np.random.default_rng(0)
     random_scores = []
@@ -54,10 +73,11 @@ def test_planner_beats_random_actions_on_a_short_hopper_episode():
     assert planned > max(random_scores) + 5
 
 
-def test_result_is_the_best_of_all_generations_and_reports_its_returns():
+@every_setting
+def test_result_is_the_best_of_all_generations_and_reports_its_returns(settings):
     env, model = hopper()
     env.reset(seed=0)
-    config = PlannerConfig(horizon=10, generations=4)
+    config = PlannerConfig(horizon=10, generations=4, **settings)
     planner = Planner(model, config, np.random.default_rng(0))
     state = model.capture(env.unwrapped.data)
     result = planner.plan(state)
@@ -78,10 +98,12 @@ def test_result_is_the_best_of_all_generations_and_reports_its_returns():
     assert result.sim_steps > 0
 
 
-def test_warm_start_is_the_shifted_best_verbatim():
+@every_optimizer
+def test_warm_start_is_the_shifted_best_verbatim(settings):
     env, model = hopper()
     env.reset(seed=0)
-    planner = Planner(model, PlannerConfig(horizon=6, generations=2), np.random.default_rng(0))
+    config = PlannerConfig(horizon=6, generations=2, **settings)
+    planner = Planner(model, config, np.random.default_rng(0))
     first = planner.plan(model.capture(env.unwrapped.data))
     planner.advance(2)
     seen = []

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from prhea import checkpoint
+from prhea.optim import OPTIMIZERS
 from prhea.train import PROGRESS_COLUMNS, TrainConfig, Trainer
 
 TINY = dict(
@@ -35,8 +36,16 @@ def progress_rows(run_dir):
     return [[v for i, v in enumerate(r.split(",")) if i not in timing] for r in lines[1:]]
 
 
-def test_resume_equals_uninterrupted(tmp_path):
-    config = TrainConfig(**TINY)
+OPTIMIZER_SETTINGS = [{"optimizer": name} for name in OPTIMIZERS] + [
+    {"optimizer": "icem", "knots": 4, "interpolation": "cubic"}
+]
+
+
+@pytest.mark.parametrize(
+    "settings", OPTIMIZER_SETTINGS, ids=["-".join(map(str, s.values())) for s in OPTIMIZER_SETTINGS]
+)
+def test_resume_equals_uninterrupted(tmp_path, settings):
+    config = TrainConfig(**TINY, **settings)
     straight = Trainer.create(config, tmp_path / "straight", threads=2)
     straight.run()
     interrupted = Trainer.create(config, tmp_path / "stopped", threads=2)

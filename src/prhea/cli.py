@@ -662,6 +662,20 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_fits(env_id: str, config: PlannerConfig) -> None:
+    """Refuse, before any output, planner settings whose cycle would not fit in memory."""
+    from prhea.planner import Planner
+    from prhea.sim import make_forward_model
+
+    env = make_env(env_id)
+    model = make_forward_model(env, 1)
+    try:
+        Planner(model, config, np.random.default_rng(0))
+    finally:
+        model.close()
+        env.close()
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from prhea.bench import run_bench
 
@@ -669,7 +683,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         args.generations = 5 if args.checkpoint else 20
     skip = ("horizon", "generations", "population_size")
     options = {k: v for k, v in _planner_fields(args).items() if k not in skip}
-    _planner_config(args)  # a clear error for bad planner options
+    _check_fits(args.env_id, _planner_config(args))
     make_env(args.env_id).close()  # and for an unknown id, before the bar is drawn
     bar = _progress(args.states, f"bench {args.env_id}", args.json)
     result = run_bench(

@@ -78,7 +78,12 @@ class Controls:
             self.knot_times = np.ceil(np.arange(self.knots) * horizon / self.knots - 1e-9)
         else:
             self.knot_times = np.arange(self.knots) * (horizon - 1) / (self.knots - 1)
-        self.basis = _weights(interpolation, self.knots, horizon, np.arange(horizon, dtype=float))
+        # W (H x K); per step it would be an H x H identity, which is never built
+        self.basis = (
+            None
+            if self.per_step
+            else _weights(interpolation, self.knots, horizon, np.arange(horizon, dtype=float))
+        )
 
     def actions(self, params: np.ndarray) -> np.ndarray:
         """(N, H, action_dim) actions of (N, D) vectors, within the bounds."""

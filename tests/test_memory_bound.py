@@ -1,0 +1,101 @@
+"""Settings whose planning cycle would not fit in memory are refused before any work, in
+one line with exit status 2; the estimate they are refused by bounds what a cycle takes."""
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+from prhea.config import MemoryBoundError, PlannerConfig
+
+
+def run_cli(*args, timeout=300):
+    return subprocess.run(
+        [sys.executable, "-m", "prhea.cli", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["play", "Hopper-v5", "--horizon", "10000"],
+        ["play", "Hopper-v5", "--horizon", "10000", "--optimizer", "pycma"],
+        ["bench", "Hopper-v5", "--horizon", "10000"],
+        ["train", "Hopper-v5", "--horizon", "10000", "--budget", "1000"],
+    ],
+    ids=["play", "play-pycma", "bench", "train"],
+)
+def test_a_cycle_that_cannot_fit_is_refused_in_one_line(args, tmp_path):
+    if args[0] == "train":
+        args = [*args, "--out", str(tmp_path / "run")]
+    started = time.perf_counter()
+    result = run_cli(*args)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+    assert "GiB" in lines[0] and "free" in lines[0] and "D=30000" in lines[0]
+    assert time.perf_counter() - started < 120
+    assert not (tmp_path / "run" / "progress.csv").exists()
+
+
+def test_knots_make_a_long_horizon_fit():
+    # H = 10000, refused above, with 20 knots searches D = 60: CMA-ES's matrices are tiny,
+    # and the rollout buffers fit
+    result = run_cli(
+        "play", "Hopper-v5", "--horizon", "10000", "--knots", "20", "--generations", "1",
+        "--max-steps", "1", "--json",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["horizon"] == 10000
+
+
+MEASURE = """
+import json, resource, sys
+import numpy as np
+from prhea.config import PlannerConfig
+from prhea.planner import Planner, memory_needed
+from prhea.sim import make_env, make_forward_model
+
+env = make_env("Hopper-v5")
+model = make_forward_model(env, 2)
+env.reset(seed=0)
+state = model.capture(env.unwrapped.data)
+name, horizon = sys.argv[1], int(sys.argv[2])
+# a short cycle first, so that first-call allocations are not counted
+warm = PlannerConfig(horizon=2, generations=2, optimizer=name)
+Planner(model, warm, np.random.default_rng(0)).plan(state)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+config = PlannerConfig(horizon=horizon, generations=2, optimizer=name)
+planner = Planner(model, config, np.random.default_rng(0))
+planner.plan(state)
+after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+needed = memory_needed(config, model, planner.dim, planner.population_size)
+print(json.dumps({"measured": after - before, "estimated": sum(needed.values())}))
+"""
+
+
+@pytest.mark.parametrize(("optimizer", "horizon"), [("cmaes", 500), ("mppi", 10000)])
+def test_the_estimate_bounds_the_measured_peak(optimizer, horizon):
+    result = subprocess.run(
+        [sys.executable, "-W", "ignore", "-c", MEASURE, optimizer, str(horizon)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    sizes = json.loads(result.stdout.strip().splitlines()[-1])
+    # an upper estimate, within a small factor of what the cycle took
+    assert sizes["measured"] <= sizes["estimated"] < 4 * sizes["measured"] + 2**26, sizes
+
+
+def test_python_api_refuses_too_before_any_simulation():
+    from prhea.planner import Planner
+    from prhea.sim import make_env, make_forward_model
+
+    env = make_env("Hopper-v5")
+    model = make_forward_model(env, 1)
+    with pytest.raises(MemoryBoundError, match="D=30000"):
+        Planner(model, PlannerConfig(horizon=10000), None)
+    model.close()
