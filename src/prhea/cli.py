@@ -298,7 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         metavar="RUN_DIR",
-        help="continue the run in RUN_DIR exactly where its checkpoint stopped",
+        help="continue the run in RUN_DIR exactly where its checkpoint stopped, with its saved "
+        "settings; only --budget (no less than the steps done), --threads and --learner may "
+        "change, and any other option that differs from the run's is an error",
     )
     train.add_argument(
         "--checkpoint-every",
@@ -357,9 +359,18 @@ def build_parser() -> argparse.ArgumentParser:
         "evaluation episodes. Jobs run in a local process pool, the largest first; the cores "
         "are split between the concurrent jobs. The progress bar shows jobs done and "
         "running and an estimated time left. Ctrl-C or SIGTERM stops the grid: running "
-        "trainings checkpoint, and a rerun goes on from there.",
+        "trainings checkpoint, and a rerun goes on from there. Each job directory remembers "
+        "its settings (job.json): a rerun of an edited grid refuses the jobs whose settings "
+        "changed, unless --force; a job given more episodes plays the missing ones. One "
+        "prhea experiment at a time may write an experiment directory.",
     )
     experiment.add_argument("grid", type=Path, help="grid file (TOML), e.g. examples/small.toml")
+    experiment.add_argument(
+        "--force",
+        action="store_true",
+        help="delete and rerun the jobs whose settings differ from those they ran with "
+        "(without it such a grid is refused, naming the jobs and what changed)",
+    )
     experiment.add_argument(
         "--status",
         action="store_true",
@@ -567,8 +578,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from prhea.train import TrainConfig, Trainer
 
     if args.resume is not None:
-        if args.out is not None:
-            raise UsageError("--resume continues its own run directory; drop --out")
+        _check_resume_options(args)
         trainer = Trainer.resume(args.resume, args.threads, args.budget, args.learner)
     else:
         if args.env_id is None:
@@ -624,7 +634,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from prhea.experiment import duration_text, load_grid, run_experiment
+    from prhea.experiment import duration_text, jobs_of, load_grid, run_experiment
 
     grid = load_grid(args.grid)
     for task in grid.tasks:
@@ -636,7 +646,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         print("\n".join(grid_status(grid, out, args.workers)))
         return 0
     bar = _progress(
-        len(grid.tasks) * len(grid.algos) * len(grid.seeds),
+        len(jobs_of(grid)),
         f"experiment {grid.name}",
         args.no_progress,
         bar_format="{desc}: {n_fmt}/{total_fmt} jobs done [{elapsed}{postfix}]",
@@ -647,7 +657,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         bar.n = done
         bar.refresh()
 
-    results = run_experiment(grid, out, args.workers, progress, args.ray)
+    results = run_experiment(grid, out, args.workers, progress, args.ray, args.force)
     bar.close()
     print(f"{len(results)} jobs finished in {out}; next: prhea report {out}", file=sys.stderr)
     print(out)
@@ -718,6 +728,61 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+# What `train --resume` may change; every other option must agree with the saved run.
+RESUME_OPTIONS = ("budget", "threads", "learner", "no_progress")
+_OPTION_FIELDS = {  # option dest -> TrainConfig field, where the names differ
+    "checkpoint_every": "checkpoint_every_cycles",
+    "checkpoint_minutes": "checkpoint_every_minutes",
+}
+
+
+def _explicit_options(parser: argparse.ArgumentParser, argv: list[str] | None) -> set[str]:
+    """The dests of the options given on the command line (not left at their defaults)."""
+    actions = [a for p in _subparsers(parser) for a in p._actions] + parser._actions
+    saved = [(a, a.default) for a in actions]
+    try:
+        for action in actions:
+            action.default = argparse.SUPPRESS
+        return set(vars(parser.parse_args(argv)))
+    finally:
+        for action, default in saved:
+            action.default = default
+
+
+def _subparsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    groups = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return [p for g in groups for p in g.choices.values()]
+
+
+def _check_resume_options(args: argparse.Namespace) -> None:
+    """`train --resume RUN_DIR` continues the saved run: an option that would change it is an
+    error naming the option and the run's value (only `RESUME_OPTIONS` may change)."""
+    if args.out is not None:
+        raise UsageError("--resume continues its own run directory; drop --out")
+    try:
+        saved = json.loads((args.resume / "config.json").read_text())["config"]
+    except (OSError, ValueError, KeyError):
+        return  # Trainer.resume says what is wrong with the directory
+    flat = {}
+    for key, value in saved.items():  # nested sections (planner, learner) count as fields
+        flat.update(value if isinstance(value, dict) else {key: value})
+    conflicts = []
+    for dest in sorted(getattr(args, "explicit", set()) - {"resume", "command", *RESUME_OPTIONS}):
+        name = _OPTION_FIELDS.get(dest, dest)
+        option = "ENV_ID" if dest == "env_id" else "--" + dest.replace("_", "-")
+        given = getattr(args, dest)
+        if name not in flat:
+            conflicts.append(f"{option} (not a setting of a saved run)")
+        elif json.dumps(given) != json.dumps(flat[name]):
+            conflicts.append(f"{option} {given} (the run has {flat[name]})")
+    if conflicts:
+        raise UsageError(
+            f"--resume {args.resume} continues the saved run; these options would change it: "
+            f"{', '.join(conflicts)}. Only --budget, --threads and --learner may change on a "
+            "resume; start a new run for other settings"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     from prhea.checkpoint import CheckpointError
     from prhea.experiment import ExperimentError, JobInterruptedError
@@ -727,7 +792,10 @@ def main(argv: list[str] | None = None) -> int:
     from prhea.sim.mujoco import UnsupportedEnvError
 
     _quiet_mujoco_warnings()
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "train" and args.resume is not None:
+        args.explicit = _explicit_options(parser, argv)
     commands = {
         "play": cmd_play,
         "train": cmd_train,

@@ -14,9 +14,11 @@ import numpy as np
 from prhea.config import default_budget
 from prhea.experiment import duration_text, saved_budget, training_progress
 from prhea.files import atomic_write_bytes, save_png
+from prhea.grid import PPO_BUDGET
 
-# The paper's numbers (its -v2 tasks, Tables I and II), for reference beside ours. PPO2 is
-# the paper's comparison from OpenAI Baselines; prhea does not run it.
+# The paper's numbers (its -v2 tasks, Tables I and II), for reference beside ours. The
+# paper's PPO2 is OpenAI Baselines' published result at 1M env steps; prhea's PPO column is
+# Stable-Baselines3's PPO with the Zoo's hyperparameters, run by the grid (`prhea.ppo`).
 PAPER = {
     "RHEA H=20": {
         "Ant-v5": "4891 +- 75", "HalfCheetah-v5": "6857 +- 379", "Hopper-v5": "285 +- 14",
@@ -42,6 +44,13 @@ PAPER = {
         "InvertedDoublePendulum-v5": "9344 +- 3", "Swimmer-v5": "138 +- 4",
         "Walker2d-v5": "3901 +- 639",
     },
+}  # fmt: skip
+
+# RL Baselines3 Zoo's published PPO results (its benchmark.md: one trained agent per task,
+# 1M env steps, the deterministic policy, the -v3 tasks), beside ours and the paper's PPO2.
+ZOO_PPO = {
+    "Ant-v5": "1327 +- 452", "HalfCheetah-v5": "5819 +- 664", "Hopper-v5": "2410 +- 10",
+    "Swimmer-v5": "282 +- 10", "Walker2d-v5": "3479 +- 822",
 }  # fmt: skip
 
 # Which of a grid's algorithms is which column of the paper's: (kind, horizon, generations).
@@ -78,8 +87,10 @@ def paper_column(result: dict) -> str | None:
     """The paper's column whose planner settings a job plays with, if any: the kind,
     horizon and generations, over full-length episodes. (p-RHEA's training budget may still
     differ from the paper's; `tables` says so in the cell.)"""
-    if result.get("max_steps") is not None:
-        return None
+    if result.get("max_steps") is not None or result.get("planner") or result.get("train"):
+        return None  # cut episodes, or another optimiser or training than the paper's
+    if result["kind"] == "ppo":
+        return "PPO2" if result.get("budget") == PPO_BUDGET else None
     return PAPER_SETTINGS.get((result["kind"], result["horizon"], result["generations"]))
 
 
@@ -132,12 +143,21 @@ def tables(results: list[dict], budgets: dict[tuple[str, str], list[int]] | None
             for column in columns:
                 algo = column_algo.get(column)
                 runs = _runs(results, task, algo)
-                ours = "not run by prhea" if column == "PPO2" else _cell(runs)
+                ours = _cell(runs)
                 trained, paper = budgets.get((task, algo), []), default_budget(task)
                 if runs and trained and trained != [paper]:
                     ours += f"; trained {_millions(trained)} steps, the paper {_millions([paper])}"
                 cells.append(f"{ours} | {PAPER[column].get(task, '-')}")
             lines.append(f"| {task} | " + " | ".join(cells) + " |")
+        if "PPO2" in columns and column_algo.get("PPO2"):
+            zoo = [f"{t} {ZOO_PPO[t]}" for t in tasks if t in ZOO_PPO]
+            if zoo:
+                lines += [
+                    "",
+                    "RL Baselines3 Zoo's published PPO (one agent per task, 1M steps, -v3): "
+                    + ", ".join(zoo)
+                    + ".",
+                ]
         sections.append("\n".join(lines))
     lines = [
         "## Every algorithm of this grid",
@@ -154,10 +174,7 @@ def tables(results: list[dict], budgets: dict[tuple[str, str], list[int]] | None
             cells.append(f"{_cell(runs) if runs else '-'} | {paper}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     sections.append("\n".join(lines))
-    settings = "; ".join(
-        f"{a}: {r['kind']} H={r['horizon']} NG={r['generations']}"
-        for a, r in {r["algo"]: r for r in results}.items()
-    )
+    settings = "; ".join(_settings(a, r) for a, r in {r["algo"]: r for r in results}.items())
     note = (
         "Mean +- std over all evaluation episodes of all training seeds. The paper's numbers "
         "are for the -v2 tasks, over 5 runs (Table I) and 25 runs (Table II). A paper column "
@@ -165,6 +182,18 @@ def tables(results: list[dict], budgets: dict[tuple[str, str], list[int]] | None
         f"a p-RHEA cell says when our training budget was not the paper's. Settings: {settings}."
     )
     return "\n\n".join([note, *sections]) + "\n"
+
+
+def _settings(algo: str, result: dict) -> str:
+    if result["kind"] == "ppo":
+        steps = _millions([result.get("budget", PPO_BUDGET)])
+        return f"{algo}: PPO (Stable-Baselines3, the Zoo's hyperparameters) for {steps} env steps"
+    text = f"{algo}: {result['kind']} H={result['horizon']} NG={result['generations']}"
+    extra = {
+        **result.get("planner", {}),
+        **{f"train.{k}": v for k, v in result.get("train", {}).items()},
+    }
+    return text + "".join(f" {k}={v}" for k, v in extra.items())
 
 
 def job_time(experiment: Path, results: list[dict]) -> tuple[float, float]:
@@ -179,6 +208,8 @@ def training_budgets(experiment: Path, results: list[dict]) -> dict[tuple[str, s
     """The training budgets (simulator steps) of the finished jobs' runs, per (task, algo)."""
     budgets: dict[tuple[str, str], set[int]] = {}
     for r in results:
+        if r["kind"] != "prhea":
+            continue
         budget = saved_budget(_run_dir(experiment, r))
         if budget is not None:
             budgets.setdefault((r["task"], r["algo"]), set()).add(budget)
@@ -225,6 +256,8 @@ def curves(experiment: Path, results: list[dict], out: Path) -> bool:
 
     runs: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]] = {}
     for r in results:
+        if r["kind"] != "prhea":  # PPO's curve counts env steps, not simulator steps
+            continue
         path = _run_dir(experiment, r) / "train" / "progress.csv"
         rows = _read_csv(path) if path.exists() else []
         if rows:

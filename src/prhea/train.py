@@ -37,6 +37,7 @@ from prhea.buffer import ReplayBuffer
 from prhea.config import PlannerConfig, default_budget
 from prhea.files import atomic_write_bytes, save_png
 from prhea.learner import make_learner
+from prhea.locks import DirectoryLock
 from prhea.nets import LearnConfig, init_params
 from prhea.planner import Planner
 from prhea.play import check_reward
@@ -193,6 +194,7 @@ class Trainer:
         )
         self.planner = Planner(self.model, config.planner_config(), self.planner_rng, self.prior)
         self._writer = None
+        self._lock: DirectoryLock | None = None  # held by create() and resume() until close()
         self._curve_drawn = -math.inf
         self.last_score: float | None = None
 
@@ -211,10 +213,15 @@ class Trainer:
         learner: str = "auto",
     ) -> Trainer:
         run_dir = Path(run_dir)
-        if (run_dir / checkpoint.FILENAME).exists():
-            raise FileExistsError(f"{run_dir} already holds a run; use --resume {run_dir}")
-        trainer = cls(config, run_dir, threads, learner)
-        run_dir.mkdir(parents=True, exist_ok=True)
+        lock = DirectoryLock(run_dir, "run directory")
+        try:
+            if (run_dir / checkpoint.FILENAME).exists():
+                raise FileExistsError(f"{run_dir} already holds a run; use --resume {run_dir}")
+            trainer = cls(config, run_dir, threads, learner)
+        except BaseException:
+            lock.release()
+            raise
+        trainer._lock = lock
         trainer._write_config()
         atomic_write_bytes(run_dir / "progress.csv", (",".join(PROGRESS_COLUMNS) + "\n").encode())
         trainer.env.reset(seed=config.seed)
@@ -229,6 +236,21 @@ class Trainer:
         learner: str = "auto",
     ) -> Trainer:
         run_dir = Path(run_dir)
+        if not (run_dir / "config.json").exists():
+            raise checkpoint.CheckpointError(f"{run_dir} holds no training run to resume")
+        lock = DirectoryLock(run_dir, "run directory")
+        try:
+            trainer = cls._resume_locked(run_dir, threads, budget, learner)
+        except BaseException:
+            lock.release()
+            raise
+        trainer._lock = lock
+        return trainer
+
+    @classmethod
+    def _resume_locked(
+        cls, run_dir: Path, threads: int | None, budget: int | None, learner: str
+    ) -> Trainer:
         try:
             saved = json.loads((run_dir / "config.json").read_text())["config"]
         except (OSError, ValueError, KeyError) as exc:
@@ -253,6 +275,12 @@ class Trainer:
         trainer = cls(config, run_dir, threads, learner)
         checkpoint.check_task(header, config.env_id, trainer.obs_dim, trainer.action_dim)
         trainer._load_state(header, arrays)
+        if budget is not None and trainer.config.total_budget < trainer.counters.sim_steps:
+            done = trainer.counters.sim_steps
+            trainer.close()
+            raise checkpoint.CheckpointError(
+                f"--budget {budget} is below the {done} simulator steps {run_dir} has done"
+            )
         if budget is not None:  # the next plain --resume keeps the new budget
             trainer._write_config()
         return trainer
@@ -391,6 +419,9 @@ class Trainer:
             self._writer = None
         self.model.close()
         self.learner.close()
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
     # -- checkpoints ---------------------------------------------------------------------------
     def save(self) -> None:

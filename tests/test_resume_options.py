@@ -1,0 +1,63 @@
+"""`prhea train --resume RUN_DIR` continues the saved run; options that would change it fail."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def run_cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "prhea.cli", *args], capture_output=True, text=True, timeout=600
+    )
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("resume") / "run"
+    made = run_cli(
+        "train", "InvertedPendulum-v5", "--budget", "3000", "--replay-start", "100",
+        "--seed", "1", "--out", str(out), "--no-progress",
+    )  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    return out
+
+
+def test_options_that_conflict_with_the_saved_run_are_named(run_dir):
+    config = (run_dir / "config.json").read_bytes()
+    result = run_cli(
+        "train", "Walker2d-v5", "--resume", str(run_dir), "--horizon", "5", "--seed", "9",
+        "--no-progress",
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1
+    for named in (
+        "ENV_ID Walker2d-v5 (the run has InvertedPendulum-v5)",
+        "--horizon 5 (the run has 20)",
+        "--seed 9 (the run has 1)",
+    ):
+        assert named in result.stderr
+    assert (run_dir / "config.json").read_bytes() == config
+
+
+def test_options_equal_to_the_saved_run_and_the_budget_may_be_given(run_dir):
+    steps = json.loads((run_dir / "config.json").read_text())["config"]["budget"]
+    result = run_cli(
+        "train", "--resume", str(run_dir), "--seed", "1", "--horizon", "20",
+        "--budget", str(steps + 2000), "--threads", "1", "--no-progress",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert json.loads((run_dir / "config.json").read_text())["config"]["budget"] == steps + 2000
+
+
+def test_a_budget_below_the_steps_done_is_refused(run_dir):
+    result = run_cli("train", "--resume", str(run_dir), "--budget", "10", "--no-progress")
+    assert result.returncode == 2
+    assert "--budget 10 is below the" in result.stderr and "simulator steps" in result.stderr
+
+
+def test_help_lists_what_a_resume_may_change():
+    result = run_cli("train", "--help")
+    text = " ".join(result.stdout.split())
+    assert "only --budget (no less than the steps done), --threads and --learner may change" in text
