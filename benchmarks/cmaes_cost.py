@@ -13,15 +13,16 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from prhea.optim.cmaes import CMAES, PyCMA
+from prhea.optim import CMAES, Problem, PyCMA, paper_population_size
 
 
 def cycle(cls, dim: int, rng: np.random.Generator) -> float:
     t0 = time.perf_counter()
-    es = cls(-np.ones(dim), np.ones(dim), rng)
+    es = cls()
+    state = es.init(Problem(-np.ones(dim), np.ones(dim), paper_population_size(dim)), {})
     for _ in range(20):
-        x = es.ask()
-        es.tell(x, -np.sum(x**2, axis=1))
+        x, state = es.ask(state, rng)
+        state = es.tell(state, x, -np.sum(x**2, axis=1))
     return (time.perf_counter() - t0) / 20
 
 

@@ -264,15 +264,23 @@ class PyCMA:
         solutions = np.asarray(solutions, dtype=np.float64)
         if not asked:
             # pycma takes one tell per ask: start its iteration by asking for the told
-            # solutions (injected, so they are its population). Its ask draws no numbers that
-            # matter then; they come from a generator of their own so that ours stays as is.
-            state.rng_slot[0] = np.random.default_rng(0)
+            # solutions, injected, so that they are its whole population. It draws nothing
+            # then (no generator is set, so a draw would fail loudly).
+            if len(solutions) != state.es.popsize:
+                raise ValueError(
+                    f"pycma is told whole populations: {len(solutions)} != {state.es.popsize}"
+                )
+            state.rng_slot[0] = None
             state.es.inject(list(state.box.to_unit(solutions)), force=True)
-            state.es.ask()
+            # told as asked (they differ from ours by round-off), so that pycma recognises
+            # them as injected and bounds their steps as it does for external solutions
+            unit = state.es.ask()
+        else:
+            unit = list(state.box.to_unit(solutions))
         fitness = np.where(np.isnan(fitness), -np.inf, np.asarray(fitness, dtype=np.float64))
         # pycma minimises and dislikes infinities: map -inf to a very bad finite value.
         cost = np.where(np.isfinite(fitness), -fitness, 1e300)
-        state.es.tell(list(state.box.to_unit(solutions)), list(cost))
+        state.es.tell(unit, list(cost))
         return state
 
     def carry(self, state: PyCMAState) -> Carry:
