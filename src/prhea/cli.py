@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import json
 import math
@@ -10,7 +11,7 @@ import os
 import sys
 import tempfile
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -133,6 +134,7 @@ def _add_planner_options(parser: argparse.ArgumentParser, generations: int | Non
     )
     _add_optimizer_options(group)
     _add_threads(group)
+    _add_env_kwargs(parser)
 
 
 def _number(kind: type):
@@ -187,6 +189,44 @@ def _planner_fields(args: argparse.Namespace) -> dict:
     names = [f.name for f in dataclasses.fields(PlannerConfig)]
     fields = {name: getattr(args, name) for name in names if hasattr(args, name)}
     return {k: v for k, v in fields.items() if v is not None or k == "population_size"}
+
+
+def _key_value(text: str) -> tuple[str, Any]:
+    """KEY:VALUE, as RL Baselines3 Zoo spells env keyword arguments; VALUE is a Python
+    literal (a number, True, (0.8, 2.0), 'text') or else the text itself (a path)."""
+    key, sep, value = text.partition(":")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"expected KEY:VALUE, got {text!r}")
+    try:
+        parsed = ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        parsed = value
+    try:
+        json.dumps(parsed)  # they are recorded in trajectories, checkpoints and configs
+    except TypeError:
+        raise argparse.ArgumentTypeError(f"{text!r}: the value must be plain data") from None
+    return key, list(parsed) if isinstance(parsed, tuple) else parsed
+
+
+class _KeyValues(argparse.Action):
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        merged = dict(getattr(namespace, self.dest, None) or {})
+        merged.update(values)
+        setattr(namespace, self.dest, merged)
+
+
+def _add_env_kwargs(parser) -> None:
+    parser.add_argument(
+        "--env-kwargs",
+        type=_key_value,
+        nargs="+",
+        action=_KeyValues,
+        default={},
+        metavar="KEY:VALUE",
+        help="keyword arguments for gymnasium.make, e.g. xml_file:/path/hopper.xml "
+        "frame_skip:5 healthy_z_range:(0.8,2.0); recorded with the trajectories, "
+        "checkpoints and run configs, and used again by replay and --resume",
+    )
 
 
 def _add_threads(parser) -> None:
@@ -467,6 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_optimizer_options(bench)
     _add_threads(bench)
+    _add_env_kwargs(bench)
     return parser
 
 
@@ -478,10 +519,8 @@ def _progress(total: int | None, desc: str, disable: bool, **options):
 
 
 def cmd_play(args: argparse.Namespace) -> int:
-    from prhea.planner import Planner
-    from prhea.play import VideoRecorder, play_episode, save_trajectory
-    from prhea.prior import LearnedPrior
-    from prhea.sim import make_forward_model
+    from prhea.evaluate import PlannerAgent
+    from prhea.play import VideoRecorder, save_trajectory
 
     if args.generations is None:
         args.generations = 5 if args.algo == "prhea" else 20
@@ -494,33 +533,29 @@ def cmd_play(args: argparse.Namespace) -> int:
     if args.video is not None:
         _check_video_path(args.video)
     config = _planner_config(args)
-    env = make_env(args.env_id, **({"render_mode": "rgb_array"} if args.video else {}))
-    limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 1000
-    max_steps = args.max_steps or limit
-    model = make_forward_model(env, args.threads)
-    params = None
-    if args.algo == "prhea":
-        from prhea.checkpoint import load_params
-
-        params = load_params(args.checkpoint, args.env_id, model.obs_dim, model.action_dim)
-    population_size = Planner(model, config, np.random.default_rng(0)).population_size
+    agent = PlannerAgent(
+        args.env_id,
+        config,
+        args.checkpoint if args.algo == "prhea" else None,
+        args.threads,
+        render=args.video is not None,
+        env_kwargs=args.env_kwargs,
+    )
+    max_steps = args.max_steps or agent.episode_limit
     episodes = []
     quiet = args.json or args.no_progress
     try:
         for i in range(args.episodes):
             seed = args.seed + i
-            rng = np.random.default_rng(seed)
-            prior = LearnedPrior(params, rng) if params is not None else None
-            planner = Planner(model, config, rng, prior)
             bar = _progress(max_steps, f"episode {i + 1}/{args.episodes} seed {seed}", quiet)
 
             def on_step(step: int, score: float, sim_steps: int, rate: float, bar=bar) -> None:
                 bar.set_postfix(ret=f"{score:.1f}", sim_steps_s=f"{rate:.0f}", refresh=False)
                 bar.update(1)
 
-            recorder = VideoRecorder(env, args.video) if args.video and i == 0 else None
+            recorder = VideoRecorder(agent.env, args.video) if args.video and i == 0 else None
             try:
-                episode = play_episode(env, planner, seed, max_steps, on_step, on_frame=recorder)
+                episode = agent.play(seed, max_steps, on_step=on_step, on_frame=recorder)
             finally:
                 if recorder is not None:
                     recorder.close(keep=sys.exc_info()[0] is None)
@@ -528,7 +563,7 @@ def cmd_play(args: argparse.Namespace) -> int:
             episodes.append(episode)
             if args.save_trajectories is not None:
                 path = args.save_trajectories / f"{args.env_id}-{args.algo}-seed{seed}.npz"
-                save_trajectory(path, args.env_id, episode)
+                save_trajectory(path, args.env_id, episode, args.env_kwargs)
             if not quiet:
                 print(
                     f"episode {i + 1}: seed {seed}, return {episode.score:.2f}, "
@@ -537,20 +572,21 @@ def cmd_play(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
     finally:
-        model.close()
-        env.close()
+        agent.close()
     scores = np.array([e.score for e in episodes])
     result = {
         "env": args.env_id,
         "algo": args.algo,
         "horizon": config.horizon,
         "generations": config.generations,
-        "population_size": population_size,
-        "threads": model.threads,
+        "population_size": agent.population_size,
+        "threads": agent.model.threads,
         "episodes": [e.summary() for e in episodes],
         "mean": float(scores.mean()),
         "std": float(scores.std()),
     }
+    if args.env_kwargs:
+        result["env_kwargs"] = args.env_kwargs
     if args.json:
         print(json.dumps(result))
     else:
@@ -583,12 +619,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         if args.env_id is None:
             raise UsageError("give ENV_ID, or --resume RUN_DIR")
-        make_env(args.env_id).close()  # a clear error for an unknown id, before any output
+        # a clear error for an unknown id or keyword, before any output
+        make_env(args.env_id, **args.env_kwargs).close()
         _planner_config(args)  # a clear error for bad planner options
         config = TrainConfig(
             env_id=args.env_id,
             seed=args.seed,
             budget=args.budget or 0,
+            env_kwargs=args.env_kwargs,
             **_planner_fields(args),
             buffer_size=args.buffer_size,
             replay_start=min(args.replay_start, args.buffer_size),

@@ -31,7 +31,8 @@ PARTIAL_EVERY_S = 60.0  # how often a long evaluation episode saves itself
 
 class PlannerAgent:
     """RHEA (no `checkpoint`) or p-RHEA (the weights of a run, a checkpoint file, or
-    "pretrained") on `env_id`, with `config`'s planner; `render` records frames."""
+    "pretrained") on `gymnasium.make(env_id, **env_kwargs)`, with `config`'s planner;
+    `render` records frames."""
 
     def __init__(
         self,
@@ -41,11 +42,14 @@ class PlannerAgent:
         threads: int | None = None,
         render: bool = False,
         backend: str = "auto",
+        env_kwargs: dict | None = None,
     ) -> None:
         from prhea.checkpoint import load_params
 
         self.env_id, self.config = env_id, config
-        self.env = make_env(env_id, **({"render_mode": "rgb_array"} if render else {}))
+        self.env_kwargs = dict(env_kwargs or {})
+        render_mode = {"render_mode": "rgb_array"} if render else {}
+        self.env = make_env(env_id, **self.env_kwargs, **render_mode)
         try:
             self.model = make_forward_model(self.env, threads, backend)
         except BaseException:

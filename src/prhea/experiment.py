@@ -216,7 +216,7 @@ def _run_job_locked(job: Job, out: Path, threads: int) -> dict[str, Any]:
             else:
                 episode = agent.play(seed, limit)
             episodes.append(episode.summary())
-            save_trajectory(out / "episodes" / f"episode{i}.npz", job.task, episode)
+            save_trajectory(out / "episodes" / f"episode{i}.npz", job.task, episode, job.env_kwargs)
             atomic_write_bytes(summary, json.dumps(episodes[-1]).encode())
     finally:
         agent.close()

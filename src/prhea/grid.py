@@ -15,6 +15,9 @@ and optionally:
   with the paper's H = 20, NG = 5 unless `train` sets them, whatever H and NG it plays with;
 - `priority`: jobs of a higher priority start first (default 0; then the most work first).
 
+A grid's `env_kwargs` table gives a task's `gymnasium.make` keyword arguments, e.g.
+`env_kwargs = { "Hopper-v5" = { xml_file = "my_hopper.xml" } }`.
+
 Every key is checked: unknown keys, wrong types, unsafe names (they become directories),
 and values out of range are `ExperimentError`s naming the file and the key.
 """
@@ -36,7 +39,7 @@ MAX_SEED = 2**31 - 1  # evaluation seeds are 10000 x (seed + 1) + i, within Gymn
 ALL_TASKS = "*"
 # Directory names: letters, digits, and . _ - : (a Gymnasium id like "Hopper-v5"); no "..".
 _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:-]*")
-_GRID_KEYS = {"name", "tasks", "seeds", "episodes", "max_steps", "algos"}
+_GRID_KEYS = {"name", "tasks", "seeds", "episodes", "max_steps", "algos", "env_kwargs"}
 _ALGO_KEYS = {
     "name",
     "algo",
@@ -94,6 +97,8 @@ class Grid:
     seeds: tuple[int, ...]
     episodes: int
     max_steps: int | None = None
+    env_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Keyword arguments of `gymnasium.make` per task id."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +110,7 @@ class Job:
     seed: int
     episodes: int
     max_steps: int | None
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
 
     @property
     def key(self) -> str:
@@ -141,6 +147,7 @@ class Job:
             "generations": self.algo.generations if self.algo.kind != "ppo" else None,
             "planner": dict(sorted(self.algo.planner.items())),
             "train": dict(sorted(self.algo.train.items())),
+            **({"env_kwargs": dict(sorted(self.env_kwargs.items()))} if self.env_kwargs else {}),
         }
 
 
@@ -168,6 +175,7 @@ def jobs_of(grid: Grid) -> list[Job]:
                         seed,
                         grid.episodes if episodes is None else episodes,
                         grid.max_steps if max_steps is None else max_steps,
+                        grid.env_kwargs.get(task, {}),
                     )
                 )
     return jobs
@@ -280,7 +288,14 @@ def load_grid(path: Path) -> Grid:
         raise top.error("needs at least one [[algos]] table")
     algos = tuple(_load_algo(path, i, a, tasks) for i, a in enumerate(algos_raw))
     _no_repeats(top, "algo name", [a.name for a in algos])
-    return Grid(name, tasks, algos, seeds, episodes, max_steps)
+    env_kwargs = top.per_task("env_kwargs", tasks, lambda k, v: v)
+    for task, kwargs in env_kwargs.items():
+        if task == ALL_TASKS or not isinstance(kwargs, dict):
+            raise top.error(
+                "env_kwargs must be a table of task -> table of keyword arguments, "
+                'e.g. env_kwargs = { "Hopper-v5" = { frame_skip = 5 } }'
+            )
+    return Grid(name, tasks, algos, seeds, episodes, max_steps, env_kwargs)
 
 
 def _load_algo(path: Path, index: int, raw: Any, grid_tasks: tuple[str, ...]) -> Algo:

@@ -34,7 +34,9 @@ class RHEAKind:
     def agent(self, job: Job, folder: Path, threads: int):
         from prhea.evaluate import PlannerAgent
 
-        return PlannerAgent(job.task, job.planner_config(), None, threads)
+        return PlannerAgent(
+            job.task, job.planner_config(), None, threads, env_kwargs=job.env_kwargs
+        )
 
 
 class PRHEAKind:
@@ -49,7 +51,11 @@ class PRHEAKind:
             trainer = Trainer.resume(run_dir, threads)
         else:
             config = TrainConfig(
-                env_id=job.task, seed=job.seed, budget=job.budget, **job.algo.train
+                env_id=job.task,
+                seed=job.seed,
+                budget=job.budget,
+                env_kwargs=job.env_kwargs,
+                **job.algo.train,
             )
             trainer = Trainer.create(config, run_dir, threads)
         counters = trainer.run()
@@ -59,7 +65,9 @@ class PRHEAKind:
     def agent(self, job: Job, folder: Path, threads: int):
         from prhea.evaluate import PlannerAgent
 
-        return PlannerAgent(job.task, job.planner_config(), folder / "train", threads)
+        return PlannerAgent(
+            job.task, job.planner_config(), folder / "train", threads, env_kwargs=job.env_kwargs
+        )
 
 
 class PPOKind:
@@ -72,12 +80,12 @@ class PPOKind:
         run_dir = folder / "train"
         if (run_dir / FILENAME).exists():
             return
-        train_ppo(job.task, job.seed, job.budget, run_dir, threads)
+        train_ppo(job.task, job.seed, job.budget, run_dir, threads, env_kwargs=job.env_kwargs)
 
     def agent(self, job: Job, folder: Path, threads: int):
         from prhea.ppo import PPOAgent
 
-        return PPOAgent(job.task, folder / "train")
+        return PPOAgent(job.task, folder / "train", env_kwargs=job.env_kwargs)
 
 
 KINDS: dict[str, JobKind] = {"rhea": RHEAKind(), "prhea": PRHEAKind(), "ppo": PPOKind()}

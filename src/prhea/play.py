@@ -8,6 +8,7 @@ forward model's prediction for that action: they must agree, or the forward mode
 from __future__ import annotations
 
 import io
+import json
 import os
 import tempfile
 import time
@@ -181,25 +182,32 @@ def play_episode(
     )
 
 
-def save_trajectory(path: Path, env_id: str, episode: Episode) -> None:
-    """One `.npz` per episode: env_id, seed, actions (T, act_dim), rewards (T)."""
+def save_trajectory(
+    path: Path, env_id: str, episode: Episode, env_kwargs: dict | None = None
+) -> None:
+    """One `.npz` per episode: env_id, seed, actions (T, act_dim), rewards (T), and the
+    env's keyword arguments as JSON (`env_kwargs`, where there are any)."""
     buffer = io.BytesIO()
+    extra = {"env_kwargs": np.array(json.dumps(env_kwargs))} if env_kwargs else {}
     np.savez(
         buffer,
         env_id=np.array(env_id),
         seed=np.array(episode.seed, dtype=np.int64),
         actions=episode.actions,
         rewards=episode.rewards,
+        **extra,
     )
     atomic_write_bytes(path, buffer.getvalue())
 
 
 def replay_return(path: Path) -> tuple[float, float]:
-    """Replay a saved trajectory in a fresh `gymnasium.make(env_id)`: (replayed, saved) return."""
+    """Replay a saved trajectory in a fresh `gymnasium.make(env_id, **env_kwargs)` (the
+    keyword arguments it was played with): (replayed, saved) return."""
     with np.load(path, allow_pickle=False) as f:
         env_id, seed = str(f["env_id"]), int(f["seed"])
         actions, rewards = f["actions"], f["rewards"]
-    env = gym.make(env_id)
+        env_kwargs = json.loads(str(f["env_kwargs"])) if "env_kwargs" in f.files else {}
+    env = gym.make(env_id, **env_kwargs)
     env.reset(seed=seed)
     total = 0.0
     for action in actions:

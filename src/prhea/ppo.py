@@ -122,6 +122,7 @@ def train_ppo(
     run_dir: Path,
     threads: int = 1,
     progress: Callable[[int], None] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> None:
     """Train PPO for `budget` env steps; writes `run_dir/config.json`, `progress.csv` (a
     row per finished training episode, as p-RHEA's) and the weights `ppo.npz`."""
@@ -134,11 +135,18 @@ def train_ppo(
     hp = hyperparameters(env_id)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    config = {"env_id": env_id, "seed": seed, "budget": budget, "hyperparameters": hp}
+    env_kwargs = dict(env_kwargs or {})
+    config = {
+        "env_id": env_id,
+        "seed": seed,
+        "budget": budget,
+        "hyperparameters": hp,
+        "env_kwargs": env_kwargs,
+    }
     atomic_write_bytes(run_dir / "config.json", json.dumps({"config": config}, indent=2).encode())
     # The Zoo normalises the rewards with the task's own discount
     venv = VecNormalize(
-        DummyVecEnv([lambda: Monitor(make_env(env_id))] * int(hp.get("n_envs", 1))),
+        DummyVecEnv([lambda: Monitor(make_env(env_id, **env_kwargs))] * int(hp.get("n_envs", 1))),
         gamma=float(hp.get("gamma", 0.99)),
     )
     venv.seed(seed)
@@ -162,12 +170,20 @@ def train_ppo(
 
     try:
         model.learn(budget, callback=Progress())
-        save_ppo(run_dir / FILENAME, env_id, model, venv, hp, seed)
+        save_ppo(run_dir / FILENAME, env_id, model, venv, hp, seed, env_kwargs)
     finally:
         venv.close()
 
 
-def save_ppo(path: Path, env_id: str, model, venv, hp: dict[str, Any], seed: int) -> None:
+def save_ppo(
+    path: Path,
+    env_id: str,
+    model,
+    venv,
+    hp: dict[str, Any],
+    seed: int,
+    env_kwargs: dict[str, Any] | None = None,
+) -> None:
     """The policy's tensors and the observation statistics, npz + JSON, no pickle."""
     arrays = {f"policy/{k}": v.detach().cpu().numpy() for k, v in model.policy.state_dict().items()}
     arrays["obs_rms/mean"] = np.asarray(venv.obs_rms.mean, dtype=np.float64)
@@ -180,6 +196,7 @@ def save_ppo(path: Path, env_id: str, model, venv, hp: dict[str, Any], seed: int
         "clip_obs": float(venv.clip_obs),
         "epsilon": float(venv.epsilon),
         "timesteps": int(model.num_timesteps),
+        "env_kwargs": dict(env_kwargs or {}),
     }
     buffer = io.BytesIO()
     np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)
@@ -187,9 +204,16 @@ def save_ppo(path: Path, env_id: str, model, venv, hp: dict[str, Any], seed: int
 
 
 class PPOAgent:
-    """A trained PPO policy (a run directory or its `ppo.npz`) playing `env_id`."""
+    """A trained PPO policy (a run directory or its `ppo.npz`) playing `env_id` (with the
+    keyword arguments it was trained with, unless `env_kwargs` gives others)."""
 
-    def __init__(self, env_id: str, path: Path, render: bool = False) -> None:
+    def __init__(
+        self,
+        env_id: str,
+        path: Path,
+        render: bool = False,
+        env_kwargs: dict[str, Any] | None = None,
+    ) -> None:
         from prhea.checkpoint import CheckpointError
 
         _, torch = _sb3()
@@ -204,10 +228,12 @@ class PPOAgent:
         if header.get("format") != FORMAT or header.get("env_id") != env_id:
             raise CheckpointError(f"{path} holds no PPO weights for {env_id}")
         self.env_id = env_id
-        self.env = make_env(env_id, **({"render_mode": "rgb_array"} if render else {}))
+        self.env_kwargs = dict(env_kwargs or header.get("env_kwargs", {}))
+        render_mode = {"render_mode": "rgb_array"} if render else {}
+        self.env = make_env(env_id, **self.env_kwargs, **render_mode)
         from stable_baselines3.common.vec_env import DummyVecEnv
 
-        venv = DummyVecEnv([lambda: make_env(env_id)])
+        venv = DummyVecEnv([lambda: make_env(env_id, **self.env_kwargs)])
         model = _build(env_id, venv, header["hyperparameters"], int(header["seed"]))
         state = {
             k.removeprefix("policy/"): torch.from_numpy(v)

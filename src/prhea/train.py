@@ -102,6 +102,8 @@ class TrainConfig:
     max_episode_steps: int = 1000
     checkpoint_every_cycles: int = 500
     checkpoint_every_minutes: float = 5.0
+    env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Keyword arguments of `gymnasium.make(env_id, ...)` (`--env-kwargs`)."""
 
     def __post_init__(self) -> None:
         if self.budget < 0:
@@ -171,7 +173,7 @@ class Trainer:
     ) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
-        self.env = make_env(config.env_id)
+        self.env = make_env(config.env_id, **config.env_kwargs)
         self.model = make_forward_model(self.env, threads)
         self.obs_dim, self.action_dim = self.model.obs_dim, self.model.action_dim
         seeds = np.random.SeedSequence(config.seed).spawn(3)

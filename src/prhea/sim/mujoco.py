@@ -79,6 +79,12 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
             raise UnsupportedEnvError(
                 f"unknown environment {env_id!r} ({message}); {SUPPORTED}"
             ) from None
+        except (TypeError, ValueError, OSError) as exc:  # keyword arguments it does not take
+            if not kwargs:
+                raise
+            given = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
+            message = " ".join(f"{type(exc).__name__}: {exc}".split())
+            raise UnsupportedEnvError(f"cannot make {env_id} with {given} ({message})") from None
     for warning in caught:
         warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
     if not isinstance(env.unwrapped, MujocoEnv):

@@ -1,0 +1,91 @@
+"""Env keyword arguments from the CLI and from grids, recorded and used again."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from prhea.play import replay_return
+
+# frame_skip 5 instead of Hopper's 4: every reward differs from the default env's
+KWARGS = ["frame_skip:5", "healthy_z_range:(0.5,2.0)"]
+
+
+def run_cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "prhea.cli", *args], capture_output=True, text=True, timeout=600
+    )
+
+
+def test_play_records_env_kwargs_and_replay_uses_them(tmp_path):
+    result = run_cli(
+        "play", "Hopper-v5", "--env-kwargs", *KWARGS, "--max-steps", "6", "--horizon", "3",
+        "--generations", "2", "--json", "--save-trajectories", str(tmp_path), "--no-progress",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    played = json.loads(result.stdout)
+    assert played["env_kwargs"] == {"frame_skip": 5, "healthy_z_range": [0.5, 2.0]}
+    (path,) = tmp_path.glob("*.npz")
+    with np.load(path, allow_pickle=False) as f:
+        assert json.loads(str(f["env_kwargs"])) == played["env_kwargs"]
+    replayed, saved = replay_return(path)
+    assert replayed == pytest.approx(saved, abs=1e-9)
+    default = tmp_path / "default.npz"  # the same actions in the default env score otherwise
+    with np.load(path, allow_pickle=False) as f:
+        np.savez(default, **{k: f[k] for k in f.files if k != "env_kwargs"})
+    assert replay_return(default)[0] != pytest.approx(saved, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        (["nope:1"], "cannot make Hopper-v5 with nope=1"),
+        (["xml_file:/no/such.xml"], "cannot make Hopper-v5 with xml_file='/no/such.xml'"),
+        (["frame_skip"], "expected KEY:VALUE"),
+    ],
+)
+def test_bad_env_kwargs_get_one_line(kwargs, needle):
+    result = run_cli("play", "Hopper-v5", "--env-kwargs", *kwargs, "--max-steps", "2")
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert needle in result.stderr
+
+
+def test_train_records_env_kwargs_and_resume_uses_them(tmp_path):
+    from prhea.train import Trainer
+
+    out = tmp_path / "run"
+    result = run_cli(
+        "train", "Hopper-v5", "--env-kwargs", *KWARGS, "--budget", "3000", "--horizon", "3",
+        "--replay-start", "50", "--out", str(out), "--no-progress",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    config = json.loads((out / "config.json").read_text())["config"]
+    assert config["env_kwargs"] == {"frame_skip": 5, "healthy_z_range": [0.5, 2.0]}
+    trainer = Trainer.resume(out, threads=1)
+    try:
+        assert trainer.env.unwrapped.frame_skip == 5
+        assert trainer.model.frame_skip == 5
+    finally:
+        trainer.close()
+    changed = run_cli("train", "--resume", str(out), "--env-kwargs", "frame_skip:4")
+    assert changed.returncode == 2 and "--env-kwargs" in changed.stderr
+
+
+def test_grid_env_kwargs_reach_the_jobs_and_their_trajectories(tmp_path):
+    from prhea.experiment import load_grid, run_experiment
+
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        "tasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 1\nmax_steps = 4\n"
+        "env_kwargs = { 'Hopper-v5' = { frame_skip = 5 } }\n"
+        "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 3\ngenerations = 1\n"
+    )
+    (result,) = run_experiment(load_grid(grid), tmp_path / "exp", workers=1)
+    assert result["env_kwargs"] == {"frame_skip": 5}
+    job = tmp_path / "exp" / "Hopper-v5" / "r" / "seed0"
+    assert json.loads((job / "job.json").read_text())["env_kwargs"] == {"frame_skip": 5}
+    replayed, saved = replay_return(job / "episodes" / "episode0.npz")
+    assert replayed == pytest.approx(saved, abs=1e-9)
