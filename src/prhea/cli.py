@@ -62,14 +62,19 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def _at_least(minimum: int, maximum: int | None = None):
+def _at_least(minimum: int, maximum: int = 2**63 - 1):
+    """An integer option in [minimum, maximum] (by default within int64, which numpy and
+    the kernel take)."""
+
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
         if value < minimum or (maximum is not None and value > maximum):
-            bound = f"between {minimum} and {maximum}" if maximum else f">= {minimum}"
+            bound = f"between {minimum} and {maximum}" if maximum < 2**63 - 1 else f">= {minimum}"
+            if value > maximum and maximum == 2**63 - 1:
+                bound = f"at most {maximum}"
             raise argparse.ArgumentTypeError(f"must be {bound}, got {value}")
         return value
 
@@ -825,7 +830,8 @@ def main(argv: list[str] | None = None) -> int:
     from prhea.checkpoint import CheckpointError
     from prhea.experiment import ExperimentError, JobInterruptedError
     from prhea.kernel import StaleKernelError
-    from prhea.play import ForwardModelMismatchError, NoRenderingError
+    from prhea.play import ForwardModelMismatchError, NoRenderingError, ReplayMismatchError
+    from prhea.ppo import BaselinesUnavailableError
     from prhea.report import ReportError
     from prhea.sim.mujoco import UnsupportedEnvError
 
@@ -855,10 +861,11 @@ def main(argv: list[str] | None = None) -> int:
         ReportError,
         LearnerUnavailableError,
         StaleKernelError,
+        BaselinesUnavailableError,
     ) as exc:
         _say(f"prhea: error: {_one_line(exc)}")
         return 2
-    except ForwardModelMismatchError as exc:
+    except (ForwardModelMismatchError, ReplayMismatchError) as exc:
         _say(f"prhea: error: {_one_line(exc)}")
         return 1
     except (KeyboardInterrupt, JobInterruptedError):
