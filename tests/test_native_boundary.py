@@ -112,6 +112,28 @@ def test_closed_loop_rollouts_that_fall_back_to_python_say_so():
         compiled.simulate_policy(start, mlp_policy(compiled, 2, 3), 2, 3)
 
 
+@pytest.mark.parametrize("backend", [pytest.param("native", marks=needs_kernel), "threads"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_closed_model_refuses_to_run_on_every_backend(backend, threads):
+    env = make_env("InvertedPendulum-v5")
+    env.reset(seed=0)
+    model = make_forward_model(env, threads=threads, backend=backend)
+    start = model.capture(env.unwrapped.data)
+    model.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        model.simulate(start, np.zeros((1, 2, 1)))
+
+
+def test_a_closed_env_copy_model_refuses_to_run():
+    env = make_env("Reacher-v5")
+    env.reset(seed=0)
+    model = make_forward_model(env, threads=1)
+    start = model.capture(env.unwrapped.data)
+    model.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        model.simulate(start, np.zeros((1, 2, 2)))
+
+
 def _imports(path: Path) -> set[str]:
     tree = ast.parse(path.read_text())
     names = set()

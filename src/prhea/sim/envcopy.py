@@ -154,5 +154,6 @@ class EnvCopyModel(ForwardModel):
         return new_states, rec
 
     def close(self) -> None:
+        super().close()
         if self._pool is not None:
             self._pool.shutdown()

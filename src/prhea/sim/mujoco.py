@@ -155,6 +155,7 @@ class ForwardModel:
         self.action_high = np.asarray(self.env.action_space.high, dtype=np.float64)
         self.action_dim = self.action_low.size
         self.obs_dim = int(np.prod(self.env.observation_space.shape))
+        self.closed = False
         # A step is diverged if MuJoCo reset the simulation inside it (time went back).
         self._min_advance = float(self.env.dt) - 0.5 * float(self.model.opt.timestep)
 
@@ -272,6 +273,8 @@ class ForwardModel:
     ) -> Rollout:
         if n < 1 or horizon < 1:
             raise ValueError(f"need at least one sequence of one step, got N={n}, H={horizon}")
+        if self.closed:
+            raise RuntimeError("this forward model was closed")
         task = self.task
         actions = np.zeros((n, horizon, self.action_dim))
         rewards = np.zeros((n, horizon))
@@ -371,7 +374,8 @@ class ForwardModel:
         raise NotImplementedError
 
     def close(self) -> None:
-        """Stop the thread pool."""
+        """Stop the thread pool; a closed model refuses to simulate."""
+        self.closed = True
 
 
 def run_workers(pool: ThreadPoolExecutor | None, work: Callable[[int], None], n: int) -> None:

@@ -352,6 +352,7 @@ class NativeModel(ForwardModel):
         return (physics_out, warm_out), self._record_rows(record)
 
     def close(self) -> None:
+        super().close()
         self._finalizer()
         self._pool = None
 

@@ -67,5 +67,6 @@ class ThreadedModel(ForwardModel):
         return (new_physics, new_warmstart), rec
 
     def close(self) -> None:
+        super().close()
         if self._pool is not None:
             self._pool.shutdown()
