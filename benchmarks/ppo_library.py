@@ -15,7 +15,9 @@ import os
 import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+os.environ.setdefault(
+    "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+)
 
 
 def main() -> None:
@@ -39,57 +41,70 @@ def main() -> None:
 
         activation = nn.relu
     env = VecNormalize(DummyVecEnv([lambda: gym.make(args.env)]))
-    model = PPO(
-        "MlpPolicy",
-        env,
-        n_steps=512,
-        batch_size=32,
-        gamma=0.999,
-        learning_rate=9.80828e-05,
-        ent_coef=0.00229519,
-        clip_range=0.2,
-        n_epochs=5,
-        gae_lambda=0.99,
-        max_grad_norm=0.7,
-        vf_coef=0.835671,
-        policy_kwargs=dict(
-            log_std_init=-2,
-            ortho_init=False,
-            activation_fn=activation,
-            net_arch=dict(pi=[256, 256], vf=[256, 256]),
-        ),
-        seed=0,
-        verbose=0,
-        device="cpu",
-    ) if args.lib == "sb3" else PPO(
-        "MlpPolicy",
-        env,
-        n_steps=512,
-        batch_size=32,
-        gamma=0.999,
-        learning_rate=9.80828e-05,
-        ent_coef=0.00229519,
-        clip_range=0.2,
-        n_epochs=5,
-        gae_lambda=0.99,
-        max_grad_norm=0.7,
-        vf_coef=0.835671,
-        policy_kwargs=dict(
-            log_std_init=-2,
-            ortho_init=False,
-            activation_fn=activation,
-            net_arch=dict(pi=[256, 256], vf=[256, 256]),
-        ),
-        seed=0,
-        verbose=0,
+    model = (
+        PPO(
+            "MlpPolicy",
+            env,
+            n_steps=512,
+            batch_size=32,
+            gamma=0.999,
+            learning_rate=9.80828e-05,
+            ent_coef=0.00229519,
+            clip_range=0.2,
+            n_epochs=5,
+            gae_lambda=0.99,
+            max_grad_norm=0.7,
+            vf_coef=0.835671,
+            policy_kwargs=dict(
+                log_std_init=-2,
+                ortho_init=False,
+                activation_fn=activation,
+                net_arch=dict(pi=[256, 256], vf=[256, 256]),
+            ),
+            seed=0,
+            verbose=0,
+            device="cpu",
+        )
+        if args.lib == "sb3"
+        else PPO(
+            "MlpPolicy",
+            env,
+            n_steps=512,
+            batch_size=32,
+            gamma=0.999,
+            learning_rate=9.80828e-05,
+            ent_coef=0.00229519,
+            clip_range=0.2,
+            n_epochs=5,
+            gae_lambda=0.99,
+            max_grad_norm=0.7,
+            vf_coef=0.835671,
+            policy_kwargs=dict(
+                log_std_init=-2,
+                ortho_init=False,
+                activation_fn=activation,
+                net_arch=dict(pi=[256, 256], vf=[256, 256]),
+            ),
+            seed=0,
+            verbose=0,
+        )
     )
     model.learn(1024)  # warm-up: first-call compilation (SBX's jit) and allocations
     started, cpu = time.perf_counter(), time.process_time()
     model.learn(args.steps, reset_num_timesteps=False)
     wall, cpu = time.perf_counter() - started, time.process_time() - cpu
-    print(json.dumps({"lib": args.lib, "env": args.env, "steps": args.steps,
-                      "wall_s": round(wall, 2), "cpu_s": round(cpu, 2),
-                      "steps_per_s": round(args.steps / wall, 1)}))
+    print(
+        json.dumps(
+            {
+                "lib": args.lib,
+                "env": args.env,
+                "steps": args.steps,
+                "wall_s": round(wall, 2),
+                "cpu_s": round(cpu, 2),
+                "steps_per_s": round(args.steps / wall, 1),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -10,7 +10,8 @@ and optionally:
   listed nor covered by "*" takes the grid's value);
 - `budget`: the training budget, one value or a table per task (p-RHEA: simulator steps,
   default the paper's; PPO: env steps, default 1M, the paper's PPO2 column);
-- `planner`: a table of `PlannerConfig` fields for play (optimiser and its settings);
+- `planner`: a table of `PlannerConfig` fields (optimiser and its settings) for play, and
+  for p-RHEA's training too;
 - `train`: a table of p-RHEA's training settings (`TrainConfig` fields). p-RHEA trains
   with the paper's H = 20, NG = 5 unless `train` sets them, whatever H and NG it plays with;
 - `priority`: jobs of a higher priority start first (default 0; then the most work first).
@@ -351,7 +352,7 @@ def _check_settings(r: _Reader, algo: Algo, task: str) -> None:
         raise r.error(f"train.{owned[0]} is the job's own; set it on the algorithm")
     for key, cls, build in (
         ("planner", PlannerConfig, lambda: Job(task, algo, 0, 1, None).planner_config()),
-        ("train", TrainConfig, lambda: TrainConfig(env_id=task, **algo.train)),
+        ("train", TrainConfig, lambda: TrainConfig(env_id=task, **{**algo.planner, **algo.train})),
     ):
         fields = {f.name: f for f in dataclasses.fields(cls)}
         for name, value in getattr(algo, key).items():

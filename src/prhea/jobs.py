@@ -41,7 +41,9 @@ class RHEAKind:
 
 class PRHEAKind:
     """p-RHEA: Algorithm 1 in `folder/train` (resumed where it stopped), then the planner
-    plays with the trained prior."""
+    plays with the trained prior. Training uses the algorithm's `planner` settings (its
+    optimiser and parametrisation) and then its `train` settings; H and NG are the paper's
+    training ones (20, 5) unless `train` sets them."""
 
     def train(self, job: Job, folder: Path, threads: int) -> None:
         from prhea.train import TrainConfig, Trainer
@@ -50,12 +52,14 @@ class PRHEAKind:
         if (run_dir / "checkpoint.npz").exists():
             trainer = Trainer.resume(run_dir, threads)
         else:
+            # the planner table sets the optimiser for training too; train overrides it
+            settings = {**job.algo.planner, **job.algo.train}
             config = TrainConfig(
                 env_id=job.task,
                 seed=job.seed,
                 budget=job.budget,
                 env_kwargs=job.env_kwargs,
-                **job.algo.train,
+                **settings,
             )
             trainer = Trainer.create(config, run_dir, threads)
         counters = trainer.run()

@@ -1,0 +1,77 @@
+"""Ship a training run's networks as a pretrained prior, and measure it in real play.
+
+    .venv/bin/python benchmarks/pretrained.py RUN_DIR [--episodes 5] [--seed 100] [--ship]
+
+Plays `--episodes` real episodes (seeds 100-104 by default, T = 1, H = 20, NG = 5) with the
+run's final networks and prints one JSON object (the run, its budget and training time, the
+returns). With `--ship` the weights are written to `src/prhea/pretrained/ENV.npz` (weights
+only, in the checkpoint format), which `--checkpoint pretrained` loads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from prhea import checkpoint
+from prhea.experiment import training_progress
+
+PRETRAINED = Path(__file__).parents[1] / "src" / "prhea" / "pretrained"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="a training run directory")
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=100)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--ship", action="store_true", help="write src/prhea/pretrained/ENV.npz")
+    args = parser.parse_args()
+    header, arrays = checkpoint.load(args.run)
+    env_id, config = header["env_id"], header["config"]
+    steps, wall_s = training_progress(args.run)
+    command = [sys.executable, "-m", "prhea.cli", "play", env_id, "--algo", "prhea"]
+    command += ["--checkpoint", str(args.run), "--episodes", str(args.episodes)]
+    command += ["--seed", str(args.seed), "--json", "--no-progress"]
+    if args.threads:
+        command += ["--threads", str(args.threads)]
+    played = json.loads(subprocess.run(command, capture_output=True, text=True, check=True).stdout)
+    budget = int(config["budget"]) or checkpoint_budget(env_id)
+    summary = {
+        "env": env_id,
+        "run": str(args.run),
+        "seed": config["seed"],
+        "budget": budget,
+        "training_sim_steps": steps,
+        "training_wall_s": round(wall_s),
+        "returns": [round(e["return"], 1) for e in played["episodes"]],
+        "mean": round(played["mean"], 1),
+        "std": round(played["std"], 1),
+        "play_wall_s": round(sum(e["wall_s"] for e in played["episodes"])),
+    }
+    if args.ship:
+        params = checkpoint.params_from(arrays, header["obs_dim"], header["action_dim"])
+        note = (
+            f"prhea train {env_id} --seed {config['seed']} ({budget / 1e6:g}M simulator "
+            f"steps); real play {summary['mean']} +- {summary['std']} over seeds "
+            f"{args.seed}-{args.seed + args.episodes - 1}"
+        )
+        checkpoint.save_weights(
+            PRETRAINED / f"{env_id}.npz", env_id, header["obs_dim"], header["action_dim"],
+            params, note,
+        )  # fmt: skip
+        summary["shipped"] = str(PRETRAINED / f"{env_id}.npz")
+    print(json.dumps(summary))
+
+
+def checkpoint_budget(env_id: str) -> int:
+    from prhea.config import default_budget
+
+    return default_budget(env_id)
+
+
+if __name__ == "__main__":
+    main()
