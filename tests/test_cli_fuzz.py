@@ -5,6 +5,7 @@ runs the parsing and every check made before work starts, in a fraction of a sec
 import argparse
 import contextlib
 import io
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -25,8 +26,10 @@ BAD = ["0", "-1", "2.9", "1e400", "nan", "inf", "-inf", "", " ", "9" * 30, str(2
        "Nope-v9", "/nonexistent/x", "x.avi", "k", "é", "--", "-h"]  # fmt: skip
 GOOD = ["1", "3", "0.5", "0.9", "Hopper-v5", "pretrained", "v.mp4", "frame_skip:5", "traj"]
 VALUES = st.sampled_from(BAD + GOOD)
+ROOT = Path(__file__).parents[1]
 POSITIONAL = {"play": "Hopper-v5", "train": "Hopper-v5", "bench": "Hopper-v5",
-              "experiment": "examples/tiny.toml", "report": "experiments/small"}  # fmt: skip
+              "experiment": str(ROOT / "examples" / "tiny.toml"),
+              "report": str(ROOT / "experiments" / "small")}  # fmt: skip
 
 
 def _options(command: str) -> list[argparse.Action]:
@@ -70,7 +73,8 @@ def argv(draw, command: str) -> list[str]:
 
 
 @pytest.fixture(autouse=True)
-def no_work(monkeypatch):
+def no_work(monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)  # relative paths among the values land here
     import prhea.bench
     import prhea.evaluate
     import prhea.experiment
