@@ -21,11 +21,9 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from prhea.checkpoint import load_params
 from prhea.config import PlannerConfig
-from prhea.planner import Planner
-from prhea.prior import LearnedPrior
-from prhea.sim import SimState, make_env, make_forward_model
+from prhea.evaluate import PlannerAgent
+from prhea.sim import SimState
 
 
 @dataclass(frozen=True)
@@ -122,24 +120,25 @@ def run_bench(
     progress: Callable[[], None] | None = None,
     checkpoint: str | None = None,
     planner_options: dict | None = None,
+    env_kwargs: dict | None = None,
 ) -> BenchResult:
     """Play `states` steps of a real episode, timing at each state one planning cycle, the
     same number of raw-MuJoCo generations, and one Gymnasium-loop generation.
 
     With `checkpoint`, the planner is p-RHEA with that run's learned prior (generation 1 is
     closed-loop policy rollouts), and the episode is a p-RHEA episode. `planner_options` are
-    more `PlannerConfig` fields (the optimiser and its settings, knots)."""
-    env = make_env(env_id)
-    model = make_forward_model(env, threads, backend)
-    rng = np.random.default_rng(seed)
-    prior = None
-    if checkpoint is not None:
-        params = load_params(checkpoint, env_id, model.obs_dim, model.action_dim)
-        prior = LearnedPrior(params, rng)
+    more `PlannerConfig` fields (the optimiser and its settings, knots); `env_kwargs` those
+    of `gymnasium.make`. The episode is set up as `prhea play` sets it up
+    (`evaluate.PlannerAgent`)."""
     config = PlannerConfig(horizon=horizon, generations=generations, **(planner_options or {}))
-    planner = Planner(model, config, rng, prior)
+    agent = PlannerAgent(
+        env_id, config, checkpoint, threads, backend=backend, env_kwargs=env_kwargs
+    )
+    env, model = agent.env, agent.model
+    planner = agent.planner(np.random.default_rng(seed))
+    prior = planner.prior
     raw = RawMujoco(model.model, model.frame_skip, model.threads)
-    loop_env = gym.make(env_id)
+    loop_env = gym.make(env_id, **(env_kwargs or {}))
     loop_env.reset(seed=seed)
     rng = np.random.default_rng(seed + 1)
     shape = (planner.population_size, horizon, model.action_dim)
@@ -183,7 +182,8 @@ def run_bench(
                 progress()
     finally:
         raw.close()
-        model.close()
+        agent.close()
+        loop_env.close()
     rate = {k: steps / seconds for k, (steps, seconds) in totals.items()}
     return BenchResult(
         env_id=env_id,

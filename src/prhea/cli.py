@@ -737,7 +737,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     skip = ("horizon", "generations", "population_size")
     options = {k: v for k, v in _planner_fields(args).items() if k not in skip}
     _check_fits(args.env_id, _planner_config(args))
-    make_env(args.env_id).close()  # and for an unknown id, before the bar is drawn
+    # and for an unknown id or keyword, before the bar is drawn
+    make_env(args.env_id, **args.env_kwargs).close()
     bar = _progress(args.states, f"bench {args.env_id}", args.json)
     result = run_bench(
         args.env_id,
@@ -750,6 +751,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         progress=lambda: bar.update(1),
         checkpoint=args.checkpoint,
         planner_options=options,
+        env_kwargs=args.env_kwargs,
     )
     bar.close()
     summary = result.as_dict()

@@ -57,6 +57,12 @@ class DirectoryLock:
             os.ftruncate(fd, 0)
         os.close(fd)  # closing the last descriptor releases the flock
 
+    def remove(self) -> None:
+        """After `release()`: delete the lock file, and the folder if nothing else is in it."""
+        with contextlib.suppress(OSError):
+            (self.folder / LOCK_FILE).unlink()
+            self.folder.rmdir()
+
     def __enter__(self) -> DirectoryLock:
         return self
 

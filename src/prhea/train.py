@@ -215,6 +215,7 @@ class Trainer:
         learner: str = "auto",
     ) -> Trainer:
         run_dir = Path(run_dir)
+        existed = run_dir.exists()
         lock = DirectoryLock(run_dir, "run directory")
         try:
             if (run_dir / checkpoint.FILENAME).exists():
@@ -222,6 +223,8 @@ class Trainer:
             trainer = cls(config, run_dir, threads, learner)
         except BaseException:
             lock.release()
+            if not existed:  # a run refused before it started leaves no directory behind
+                lock.remove()
             raise
         trainer._lock = lock
         trainer._write_config()
