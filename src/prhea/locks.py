@@ -30,6 +30,7 @@ class DirectoryLock:
 
     def __init__(self, folder: Path, what: str) -> None:
         folder = Path(folder)
+        self._created = [d for d in (folder, *folder.parents) if not d.exists()]
         folder.mkdir(parents=True, exist_ok=True)
         path = folder / LOCK_FILE
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -58,10 +59,12 @@ class DirectoryLock:
         os.close(fd)  # closing the last descriptor releases the flock
 
     def remove(self) -> None:
-        """After `release()`: delete the lock file, and the folder if nothing else is in it."""
+        """After `release()`: delete the lock file, and the folders the lock made if nothing
+        else is in them."""
         with contextlib.suppress(OSError):
             (self.folder / LOCK_FILE).unlink()
-            self.folder.rmdir()
+            for folder in self._created:  # innermost first
+                folder.rmdir()
 
     def __enter__(self) -> DirectoryLock:
         return self

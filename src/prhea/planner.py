@@ -75,16 +75,19 @@ class Planner:
         self.rng = rng
         self.prior = prior
         horizon = config.horizon
-        self.controls = Controls(
-            horizon, model.action_low, model.action_high, config.knots, config.interpolation
-        )
-        self.dim = self.controls.dim
         # NP follows the sequence's H x action_dim whatever the parametrisation, so that
         # knots search at the same simulator budget as per-step actions.
         self.population_size = config.population_size or paper_population_size(
             horizon * model.action_dim
         )
-        check_memory(config, model, self.dim, self.population_size)
+        # before anything of the sequence's size is allocated
+        check_memory(
+            config, model, (config.knots or horizon) * model.action_dim, self.population_size
+        )
+        self.controls = Controls(
+            horizon, model.action_low, model.action_high, config.knots, config.interpolation
+        )
+        self.dim = self.controls.dim
         self.optimizer = make_optimizer(config.optimizer, **config.optimizer_settings())
         self.problem = Problem(
             self.controls.low,

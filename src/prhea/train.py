@@ -34,12 +34,12 @@ from gymnasium.wrappers import TimeLimit
 
 from prhea import checkpoint
 from prhea.buffer import ReplayBuffer
-from prhea.config import PlannerConfig, default_budget
+from prhea.config import MemoryBoundError, PlannerConfig, default_budget
 from prhea.files import atomic_write_bytes, save_png
 from prhea.learner import make_learner
 from prhea.locks import DirectoryLock
 from prhea.nets import LearnConfig, init_params
-from prhea.planner import Planner
+from prhea.planner import Planner, available_memory
 from prhea.play import check_reward
 from prhea.prior import LearnedPrior
 from prhea.sim import make_env, make_forward_model
@@ -189,6 +189,16 @@ class Trainer:
             self.model.close()
             self.env.close()
             raise
+        needed = 4 * config.buffer_size * (self.obs_dim + self.action_dim + 1)  # float32
+        if needed > available_memory():
+            self.model.close()
+            self.learner.close()
+            self.env.close()
+            raise MemoryBoundError(
+                f"a replay buffer of {config.buffer_size} samples needs {needed / 2**30:.1f} "
+                f"GiB, more than the {available_memory() / 2**30:.1f} GiB free; lower "
+                "--buffer-size"
+            )
         self.buffer = ReplayBuffer(config.buffer_size, self.obs_dim, self.action_dim)
         self.counters = Counters()
         self.prior = LearnedPrior(
