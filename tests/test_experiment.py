@@ -119,7 +119,7 @@ def test_ray_gives_the_same_results_as_the_local_pool(tmp_path):
 
 
 def test_an_interrupted_job_replays_only_its_unfinished_episodes(tmp_path, monkeypatch):
-    from prhea import play
+    from prhea import evaluate
     from prhea.experiment import Algo, Job, run_job
 
     job = Job("Hopper-v5", Algo("rhea-h5", "rhea", horizon=5, generations=2), 0, 3, 10)
@@ -128,8 +128,8 @@ def test_an_interrupted_job_replays_only_its_unfinished_episodes(tmp_path, monke
     (tmp_path / "job" / "results.json").unlink()
     (tmp_path / "job" / "episodes" / "episode2.json").unlink()
     played = []
-    real = play.play_episode
-    monkeypatch.setattr(play, "play_episode", lambda *a, **k: played.append(a) or real(*a, **k))
+    real = evaluate.play_episode
+    monkeypatch.setattr(evaluate, "play_episode", lambda *a, **k: played.append(a) or real(*a, **k))
     again = run_job(job, tmp_path / "job", threads=1)
     assert len(played) == 1
     assert [e["return"] for e in again["episodes"]] == [e["return"] for e in first["episodes"]]
@@ -239,7 +239,7 @@ def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
     row = next(line for line in table_2.splitlines() if line.startswith("| Hopper-v5"))
     # p-RHEA with NG=2 is not the paper's setting either
     assert row.endswith("| not in this grid | 2795 +- 727 |")
-    assert "not run by prhea | 2316 +- 796" in row  # PPO2, the paper's only
+    assert "| not in this grid | 2316 +- 796 |" in row  # no PPO job in this grid
     assert "| 1000.0 +- 0.0 (1 seed, 1 episode) | - |" in ours
     assert "| 20.0 +- 0.0 (1 seed, 1 episode) | - |" in ours
     # p-RHEA with the paper's settings, trained for less than the paper's 10M
@@ -251,6 +251,22 @@ def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
     )
     text = tables(results, {("Hopper-v5", "prhea-h20"): [10_000_000]})
     assert "| 2100.0 +- 100.0 (1 seed, 2 episodes) | 2795 +- 727 |" in text
+    # PPO fills the PPO2 column at the paper's 1M env steps only; another optimiser than
+    # CMA-ES is not the paper's RHEA; a job without results yet is counted as such
+    ppo = dict(result("ppo", "ppo", None, None, 0, [2400.0]), budget=1_000_000)
+    short = dict(result("ppo-short", "ppo", None, None, 0, [50.0]), budget=2048)
+    mppi = dict(result("mppi", "rhea", 50, 50, 0, [400.0]), planner={"optimizer": "mppi"})
+    waiting = dict(result("prhea-h20", "prhea", 20, 5, 1, []), budget=10_000_000)
+    text = tables([*results, ppo, short, mppi], unfinished=[waiting])
+    row = next(line for line in text.split("## ")[2].splitlines() if line.startswith("| Hop"))
+    assert (
+        "| not in this grid | 439 +- 82 | 2400.0 +- 0.0 (1 seed, 1 episode) | 2316 +- 796 |" in row
+    )
+    assert "2100.0 +- 100.0 (1 seed, 2 episodes); 1 more job not finished | 2795 +- 727 |" in row
+    assert "Hopper-v5 2410 +- 10" in text  # the Zoo's published PPO figure beside ours
+    waiting_rhea = dict(result("rhea-h50", "rhea", 50, 50, 0, []))
+    text = tables(results, unfinished=[waiting_rhea])
+    assert "| not finished yet (1 job) | 439 +- 82 |" in text
 
 
 def test_sigterm_stops_the_grid_and_its_running_training(tmp_path):

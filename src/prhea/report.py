@@ -14,7 +14,7 @@ import numpy as np
 from prhea.config import default_budget
 from prhea.experiment import duration_text, saved_budget, training_progress
 from prhea.files import atomic_write_bytes, save_png
-from prhea.grid import PPO_BUDGET
+from prhea.grid import PPO_BUDGET, Algo, Grid, jobs_of
 
 # The paper's numbers (its -v2 tasks, Tables I and II), for reference beside ours. The
 # paper's PPO2 is OpenAI Baselines' published result at 1M env steps; prhea's PPO column is
@@ -83,6 +83,38 @@ def load_results(experiment: Path) -> list[dict]:
     return results
 
 
+def grid_order(experiment: Path) -> tuple[list[str], list[str]] | None:
+    """The grid's tasks and algorithm names in its file's order (from `grid.json`)."""
+    path = experiment / "grid.json"
+    if not path.exists():
+        return None
+    data = json.loads(path.read_text())
+    return list(data["tasks"]), [a["name"] for a in data["algos"]]
+
+
+def unfinished_jobs(experiment: Path) -> list[dict]:
+    """The settings of the grid's jobs (its `grid.json`) that have no results yet."""
+    path = experiment / "grid.json"
+    if not path.exists():
+        return []
+    data = json.loads(path.read_text())
+    algos = []
+    for a in data["algos"]:
+        a = dict(a)
+        if a.get("tasks") is not None:
+            a["tasks"] = tuple(a["tasks"])
+        algos.append(Algo(**a))
+    grid = Grid(
+        **{**data, "tasks": tuple(data["tasks"]), "seeds": tuple(data["seeds"]),
+           "algos": tuple(algos)}
+    )  # fmt: skip
+    return [
+        job.settings()
+        for job in jobs_of(grid)
+        if not (experiment / job.key / "results.json").exists()
+    ]
+
+
 def paper_column(result: dict) -> str | None:
     """The paper's column whose planner settings a job plays with, if any: the kind,
     horizon and generations, over full-length episodes. (p-RHEA's training budget may still
@@ -119,17 +151,34 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("s" if n != 1 else "")
 
 
-def tables(results: list[dict], budgets: dict[tuple[str, str], list[int]] | None = None) -> str:
+def tables(
+    results: list[dict],
+    budgets: dict[tuple[str, str], list[int]] | None = None,
+    unfinished: list[dict] | None = None,
+    order: tuple[list[str], list[str]] | None = None,
+) -> str:
     """Markdown: Tables I and II in the paper's layout (one row per task of the grid; ours
     beside the paper's for each of its columns, from the grid's first algorithm with those
     settings), then every algorithm of the grid. `budgets[(task, algo)]` is the training
-    budget of p-RHEA runs; where it is not the paper's, the cell says so."""
-    budgets = budgets or {}
-    tasks = list(dict.fromkeys(r["task"] for r in results))
-    algos = list(dict.fromkeys(r["algo"] for r in results))
+    budget of p-RHEA runs; where it is not the paper's, the cell says so. `unfinished` are
+    the settings of the grid's jobs without results; a cell counts those it still waits for."""
+    budgets, unfinished = budgets or {}, unfinished or []
+    tasks = list(dict.fromkeys([r["task"] for r in results] + [u["task"] for u in unfinished]))
+    algos = list(dict.fromkeys([r["algo"] for r in results] + [u["algo"] for u in unfinished]))
+    if order is not None:  # the grid's order of tasks and algorithms
+        tasks.sort(key=lambda t: order[0].index(t) if t in order[0] else len(order[0]))
+        algos.sort(key=lambda a: order[1].index(a) if a in order[1] else len(order[1]))
     column_algo = {}  # the paper's column -> the grid's first algorithm with its settings
-    for r in results:
+    for r in results + unfinished:
         column_algo.setdefault(paper_column(r), r["algo"])
+
+    def cell(task: str, algo: str | None) -> str:
+        runs = _runs(results, task, algo)
+        waiting = len(_runs(unfinished, task, algo))
+        if not runs:
+            return f"not finished yet ({_count(waiting, 'job')})" if waiting else _cell(runs)
+        return _cell(runs) + (f"; {_count(waiting, 'more job')} not finished" if waiting else "")
+
     sections = []
     for title, columns in PAPER_TABLES:
         lines = [
@@ -143,7 +192,7 @@ def tables(results: list[dict], budgets: dict[tuple[str, str], list[int]] | None
             for column in columns:
                 algo = column_algo.get(column)
                 runs = _runs(results, task, algo)
-                ours = _cell(runs)
+                ours = cell(task, algo)
                 trained, paper = budgets.get((task, algo), []), default_budget(task)
                 if runs and trained and trained != [paper]:
                     ours += f"; trained {_millions(trained)} steps, the paper {_millions([paper])}"
@@ -168,13 +217,15 @@ def tables(results: list[dict], budgets: dict[tuple[str, str], list[int]] | None
     for task in tasks:
         cells = []
         for algo in algos:
-            runs = _runs(results, task, algo)
+            runs = _runs(results, task, algo) or _runs(unfinished, task, algo)
             column = paper_column(runs[0]) if runs else None
             paper = PAPER[column].get(task, "-") if column and column_algo[column] == algo else "-"
-            cells.append(f"{_cell(runs) if runs else '-'} | {paper}")
+            cells.append(f"{cell(task, algo) if runs else '-'} | {paper}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     sections.append("\n".join(lines))
-    settings = "; ".join(_settings(a, r) for a, r in {r["algo"]: r for r in results}.items())
+    settings = "; ".join(
+        _settings(a, r) for a, r in {r["algo"]: r for r in unfinished + results}.items()
+    )
     note = (
         "Mean +- std over all evaluation episodes of all training seeds. The paper's numbers "
         "are for the -v2 tasks, over 5 runs (Table I) and 25 runs (Table II). A paper column "
@@ -427,7 +478,9 @@ def write_report(
             f"p-RHEA trained for {listed} simulator steps (the paper: 10M, and 50M for Ant, "
             f"HalfCheetah, Humanoid and Swimmer).\n\n" + cost
         )
-    text = "# Results\n\n" + tables(results, budgets) + "\n" + cost
+    unfinished = unfinished_jobs(experiment)
+    text = "# Results\n\n" + tables(results, budgets, unfinished, grid_order(experiment))
+    text += "\n" + cost
     atomic_write_bytes(written[0], text.encode())
     scores(results, out / "scores.png")
     written.append(out / "scores.png")

@@ -252,7 +252,9 @@ class Trainer:
     ) -> Trainer:
         run_dir = Path(run_dir)
         if not (run_dir / "config.json").exists():
-            raise checkpoint.CheckpointError(f"{run_dir} holds no training run to resume")
+            raise checkpoint.CheckpointError(
+                f"{run_dir} holds no training run to resume (no config.json)"
+            )
         lock = DirectoryLock(run_dir, "run directory")
         try:
             trainer = cls._resume_locked(run_dir, threads, budget, learner)
