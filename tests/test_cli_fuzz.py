@@ -23,7 +23,8 @@ def _reached(*args, **kwargs):
 
 
 BAD = ["0", "-1", "2.9", "1e400", "nan", "inf", "-inf", "", " ", "9" * 30, str(2**63),
-       "Nope-v9", "/nonexistent/x", "x.avi", "k", "é", "--", "-h"]  # fmt: skip
+       "Nope-v9", "/nonexistent/x", "x.avi", "k", "é", "--", "-h", "frame_skip:0",
+       "healthy_z_range:5", "xml_file:/nope.xml", "nope:1"]  # fmt: skip
 GOOD = ["1", "3", "0.5", "0.9", "Hopper-v5", "pretrained", "v.mp4", "frame_skip:5", "traj"]
 VALUES = st.sampled_from(BAD + GOOD)
 ROOT = Path(__file__).parents[1]

@@ -44,6 +44,8 @@ def test_play_records_env_kwargs_and_replay_uses_them(tmp_path):
         (["nope:1"], "cannot make Hopper-v5 with nope=1"),
         (["xml_file:/no/such.xml"], "cannot make Hopper-v5 with xml_file='/no/such.xml'"),
         (["frame_skip"], "expected KEY:VALUE"),
+        (["frame_skip:0"], "cannot make Hopper-v5 with frame_skip=0 (ZeroDivisionError"),
+        (["healthy_z_range:5"], "Hopper-v5's settings do not fit its task"),
     ],
 )
 def test_bad_env_kwargs_get_one_line(kwargs, needle):
@@ -72,6 +74,11 @@ def test_train_records_env_kwargs_and_resume_uses_them(tmp_path):
         trainer.close()
     changed = run_cli("train", "--resume", str(out), "--env-kwargs", "frame_skip:4")
     assert changed.returncode == 2 and "--env-kwargs" in changed.stderr
+    same = run_cli(
+        "train", "--resume", str(out), "--env-kwargs", "healthy_z_range:(0.5,2.0)",
+        "frame_skip:5", "--budget", "4000", "--no-progress",
+    )  # fmt: skip
+    assert same.returncode == 0, same.stderr  # the saved values, in another order
 
 
 def test_grid_env_kwargs_reach_the_jobs_and_their_trajectories(tmp_path):

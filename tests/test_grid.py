@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from prhea import experiment
 from prhea.experiment import (
     ExperimentError,
     _write_tree,
@@ -135,6 +136,18 @@ def test_an_edited_grid_is_refused_and_force_reruns_the_changed_jobs(tmp_path):
     assert json.loads(results.read_text())["horizon"] == 4
 
 
+def test_env_kwargs_added_to_a_grid_change_its_jobs(tmp_path):
+    grid = HEAD + "episodes = 1\nmax_steps = 2\n"
+    algo = "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 2\ngenerations = 1\n"
+    out = tmp_path / "exp"
+    run_experiment(load_grid(write(tmp_path, grid + algo, "a.toml")), out, workers=1)
+    kwargs = "env_kwargs = { 'Hopper-v5' = { frame_skip = 5 } }\n"
+    edited = load_grid(write(tmp_path, grid + kwargs + algo, "b.toml"))
+    assert changed_jobs(jobs_of(edited), out) == {
+        "Hopper-v5/r/seed0": ['env_kwargs {} -> {"frame_skip": 5}']
+    }
+
+
 def test_more_episodes_play_only_the_missing_ones(tmp_path):
     grid = HEAD + "max_steps = 3\n[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 3\n"
     out = tmp_path / "exp"
@@ -204,7 +217,14 @@ def test_files_returned_by_a_ray_task_stay_in_their_job_directory(tmp_path):
         with pytest.raises(ExperimentError, match="outside"):
             _write_tree(job, {name: b"x"})
     assert not (tmp_path / "escape.txt").exists()
-    _write_tree(job, {"episodes/episode0.json": b"{}"})
+    order = []
+    real = experiment.atomic_write_bytes
+    experiment.atomic_write_bytes = lambda path, data: order.append(path.name) or real(path, data)
+    try:
+        _write_tree(job, {"results.json": b"{}", "episodes/episode0.json": b"{}", ".lock": b"1"})
+    finally:
+        experiment.atomic_write_bytes = real
+    assert order == ["episode0.json", "results.json"]  # the results last, no lock file
     assert (job / "episodes" / "episode0.json").read_bytes() == b"{}"
 
 
@@ -216,11 +236,17 @@ def _stop_at(stop_step):
     return on_step
 
 
-def test_an_interrupted_long_episode_goes_on_to_the_same_result(tmp_path):
+@pytest.mark.parametrize(
+    ("optimizer", "knots"),
+    [("cmaes", None), ("pycma", None), ("icem", None), ("mppi", None), ("ps", None), ("icem", 2)],
+)
+def test_an_interrupted_long_episode_goes_on_to_the_same_result(tmp_path, optimizer, knots):
     from prhea.config import PlannerConfig
     from prhea.evaluate import PlannerAgent
 
-    config = PlannerConfig(horizon=4, generations=2)
+    # the optimisers that carry their search distribution from cycle to cycle (iCEM, MPPI,
+    # predictive sampling) must get it back too
+    config = PlannerConfig(horizon=4, generations=2, optimizer=optimizer, knots=knots)
     with PlannerAgent("Hopper-v5", config, threads=1) as agent:
         whole = agent.play(seed=3, max_steps=12, rng_seed=7)
         partial = tmp_path / "episode0.partial.npz"
@@ -236,6 +262,7 @@ def test_an_interrupted_long_episode_goes_on_to_the_same_result(tmp_path):
 
 
 def test_a_partial_episode_that_does_not_replay_is_refused(tmp_path):
+    from prhea.checkpoint import CheckpointError
     from prhea.config import PlannerConfig
     from prhea.evaluate import PlannerAgent, load_partial, save_partial
     from prhea.play import ReplayMismatchError
@@ -245,8 +272,14 @@ def test_a_partial_episode_that_does_not_replay_is_refused(tmp_path):
         with pytest.raises(KeyboardInterrupt):
             agent.play_resumable(partial, 3, 6, every_s=0, on_step=_stop_at(4))
         rng = np.random.default_rng(0)
-        saved = load_partial(partial, 3, rng)
+        saved = load_partial(partial, 3, rng, agent.setup())
         tampered = type(saved)(**{**saved.__dict__, "rewards": saved.rewards + 1e-12})
-        save_partial(partial, tampered, rng)
+        save_partial(partial, tampered, rng, agent.setup())
         with pytest.raises(ReplayMismatchError, match="does not replay"):
             agent.play_resumable(partial, 3, 6)
+    other = PlannerConfig(horizon=3, generations=2)  # another NG than the saved episode's
+    with (
+        PlannerAgent("Hopper-v5", other, threads=1) as agent,
+        pytest.raises(CheckpointError, match="played with other settings"),
+    ):
+        agent.play_resumable(partial, 3, 6)

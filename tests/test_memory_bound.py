@@ -2,6 +2,7 @@
 one line with exit status 2; the estimate they are refused by bounds what a cycle takes."""
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -10,10 +11,17 @@ import pytest
 
 from prhea.config import MemoryBoundError, PlannerConfig
 
+# The refusals below must not depend on the machine's memory: cap what prhea sees at 16 GiB
+LIMIT = {**os.environ, "PRHEA_MEMORY_LIMIT": str(16 * 2**30)}
+
 
 def run_cli(*args, timeout=300):
     return subprocess.run(
-        [sys.executable, "-m", "prhea.cli", *args], capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "prhea.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=LIMIT,
     )
 
 
@@ -52,7 +60,7 @@ def test_knots_make_a_long_horizon_fit():
 
 
 MEASURE = """
-import json, resource, sys
+import json, sys, tracemalloc
 import numpy as np
 from prhea.config import PlannerConfig
 from prhea.planner import Planner, memory_needed
@@ -66,13 +74,15 @@ name, horizon = sys.argv[1], int(sys.argv[2])
 # a short cycle first, so that first-call allocations are not counted
 warm = PlannerConfig(horizon=2, generations=2, optimizer=name)
 Planner(model, warm, np.random.default_rng(0)).plan(state)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+# numpy reports its allocations to tracemalloc: the peak of the cycle's own, whatever the
+# process held before (the RSS high-water mark read 0 when the warm-up had reached it)
+tracemalloc.start()
 config = PlannerConfig(horizon=horizon, generations=2, optimizer=name)
 planner = Planner(model, config, np.random.default_rng(0))
 planner.plan(state)
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+measured = tracemalloc.get_traced_memory()[1]
 needed = memory_needed(config, model, planner.dim, planner.population_size)
-print(json.dumps({"measured": after - before, "estimated": sum(needed.values())}))
+print(json.dumps({"measured": measured, "estimated": sum(needed.values())}))
 """
 
 
@@ -90,9 +100,12 @@ def test_the_estimate_bounds_the_measured_peak(optimizer, horizon):
     assert sizes["measured"] <= sizes["estimated"] < 4 * sizes["measured"] + 2**26, sizes
 
 
-def test_python_api_refuses_too_before_any_simulation():
+def test_python_api_refuses_too_before_any_simulation(monkeypatch):
+    from prhea import planner
     from prhea.planner import Planner
     from prhea.sim import make_env, make_forward_model
+
+    monkeypatch.setattr(planner, "available_memory", lambda: 16 * 2**30)
 
     env = make_env("Hopper-v5")
     model = make_forward_model(env, 1)

@@ -681,7 +681,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     grid = load_grid(args.grid)
     for task in grid.tasks:
-        make_env(task).close()  # unknown ids fail here, before any job starts
+        make_env(task, **grid.env_kwargs.get(task, {})).close()  # bad ids fail here, first
     out = args.out or Path("experiments") / grid.name
     if args.status:
         from prhea.experiment import grid_status
@@ -715,17 +715,19 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_fits(env_id: str, config: PlannerConfig) -> None:
+def _check_fits(env_id: str, config: PlannerConfig, env_kwargs: dict | None = None) -> None:
     """Refuse, before any output, planner settings whose cycle would not fit in memory."""
     from prhea.planner import Planner
     from prhea.sim import make_forward_model
 
-    env = make_env(env_id)
-    model = make_forward_model(env, 1)
+    env = make_env(env_id, **(env_kwargs or {}))
     try:
-        Planner(model, config, np.random.default_rng(0))
+        model = make_forward_model(env, 1)
+        try:
+            Planner(model, config, np.random.default_rng(0))
+        finally:
+            model.close()
     finally:
-        model.close()
         env.close()
 
 
@@ -736,7 +738,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         args.generations = 5 if args.checkpoint else 20
     skip = ("horizon", "generations", "population_size")
     options = {k: v for k, v in _planner_fields(args).items() if k not in skip}
-    _check_fits(args.env_id, _planner_config(args))
+    _check_fits(args.env_id, _planner_config(args), args.env_kwargs)
     # and for an unknown id or keyword, before the bar is drawn
     make_env(args.env_id, **args.env_kwargs).close()
     bar = _progress(args.states, f"bench {args.env_id}", args.json)
@@ -810,7 +812,7 @@ def _check_resume_options(args: argparse.Namespace) -> None:
         return  # Trainer.resume says what is wrong with the directory
     flat = {}
     for key, value in saved.items():  # nested sections (planner, learner) count as fields
-        flat.update(value if isinstance(value, dict) else {key: value})
+        flat.update(value if key in ("planner", "learner") else {key: value})
     conflicts = []
     for dest in sorted(getattr(args, "explicit", set()) - {"resume", "command", *RESUME_OPTIONS}):
         name = _OPTION_FIELDS.get(dest, dest)
@@ -818,7 +820,7 @@ def _check_resume_options(args: argparse.Namespace) -> None:
         given = getattr(args, dest)
         if name not in flat:
             conflicts.append(f"{option} (not a setting of a saved run)")
-        elif json.dumps(given) != json.dumps(flat[name]):
+        elif json.dumps(given, sort_keys=True) != json.dumps(flat[name], sort_keys=True):
             conflicts.append(f"{option} {given} (the run has {flat[name]})")
     if conflicts:
         raise UsageError(

@@ -11,6 +11,7 @@ An RHEA H=50 episode of Humanoid takes hours.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import time
@@ -56,15 +57,16 @@ class PlannerAgent:
             self.env.close()
             raise
         self.params = None
-        if checkpoint is not None:
-            try:
+        try:
+            if checkpoint is not None:
                 self.params = load_params(
                     checkpoint, env_id, self.model.obs_dim, self.model.action_dim
                 )
-            except BaseException:
-                self.close()
-                raise
-        self.population_size = self.planner(np.random.default_rng(0)).population_size
+            # the planner refuses settings that would not fit in memory, before any work
+            self.population_size = self.planner(np.random.default_rng(0)).population_size
+        except BaseException:
+            self.close()
+            raise
 
     @property
     def algo(self) -> str:
@@ -112,12 +114,13 @@ class PlannerAgent:
         """`play`, saving the episode so far to `partial_path` every `every_s` seconds and
         continuing from it where it exists (the file is removed once the episode is over)."""
         rng = np.random.default_rng(seed if rng_seed is None else rng_seed)
-        start = load_partial(partial_path, seed, rng) if partial_path.exists() else None
+        setup = self.setup()
+        start = load_partial(partial_path, seed, rng, setup) if partial_path.exists() else None
         last = [time.perf_counter()]
 
         def on_partial(partial: PartialEpisode) -> None:
             if time.perf_counter() - last[0] >= every_s:
-                save_partial(partial_path, partial, rng)
+                save_partial(partial_path, partial, rng, setup)
                 last[0] = time.perf_counter()
 
         episode = play_episode(
@@ -132,6 +135,16 @@ class PlannerAgent:
         partial_path.unlink(missing_ok=True)
         return episode
 
+    def setup(self) -> dict:
+        """What an episode of this agent depends on besides its seed, as JSON: a partial
+        episode saved under other settings is not continued."""
+        return {
+            "env_id": self.env_id,
+            "env_kwargs": self.env_kwargs,
+            "algo": self.algo,
+            "planner": dataclasses.asdict(self.config),
+        }
+
     def close(self) -> None:
         self.model.close()
         self.env.close()
@@ -143,9 +156,11 @@ class PlannerAgent:
         self.close()
 
 
-def save_partial(path: Path, partial: PartialEpisode, rng: np.random.Generator) -> None:
-    """An episode part way, with the generator's state at that point (npz + JSON, no
-    pickle), written atomically."""
+def save_partial(
+    path: Path, partial: PartialEpisode, rng: np.random.Generator, setup: dict | None = None
+) -> None:
+    """An episode part way, with the generator's state at that point and the agent's
+    `setup` (npz + JSON, no pickle), written atomically."""
     from prhea.checkpoint import rng_state
 
     header = {
@@ -153,35 +168,44 @@ def save_partial(path: Path, partial: PartialEpisode, rng: np.random.Generator) 
         "sim_steps": partial.sim_steps,
         "wall_s": partial.wall_s,
         "rng": rng_state(rng),
+        "setup": setup or {},
     }
     arrays = {"actions": partial.actions, "rewards": partial.rewards}
-    for name, value in (("warm_start", partial.warm_start), ("best", partial.best)):
-        arrays[name] = np.zeros(0) if value is None else value
+    arrays.update({f"planner/{k}": v for k, v in partial.planner_state.items()})
     buffer = io.BytesIO()
     np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def load_partial(path: Path, seed: int, rng: np.random.Generator) -> PartialEpisode:
-    """The episode saved at `path`; sets `rng` to its saved state."""
+def load_partial(
+    path: Path, seed: int, rng: np.random.Generator, setup: dict | None = None
+) -> PartialEpisode:
+    """The episode saved at `path`, which must be of `seed` and `setup`; sets `rng` to its
+    saved state."""
     from prhea.checkpoint import CheckpointError, restore_rng
 
     try:
         with np.load(path, allow_pickle=False) as f:
             header = json.loads(f["header"].tobytes())
-            arrays = {k: f[k] for k in ("actions", "rewards", "warm_start", "best")}
+            arrays = {k: f[k] for k in f.files if k != "header"}
         saved_rng = restore_rng(header["rng"])
+        actions, rewards = arrays["actions"], arrays["rewards"]
     except (OSError, ValueError, KeyError) as exc:
         raise CheckpointError(f"partial episode {path} is unreadable ({exc}); delete it") from None
     if header["seed"] != seed:
         raise CheckpointError(f"partial episode {path} is of seed {header['seed']}, not {seed}")
+    if setup is not None and header.get("setup") != json.loads(json.dumps(setup)):
+        raise CheckpointError(
+            f"partial episode {path} was played with other settings; delete it to replay it"
+        )
     rng.bit_generator.state = saved_rng.bit_generator.state
     return PartialEpisode(
         seed=seed,
-        actions=arrays["actions"],
-        rewards=arrays["rewards"],
+        actions=actions,
+        rewards=rewards,
         sim_steps=int(header["sim_steps"]),
         wall_s=float(header["wall_s"]),
-        warm_start=arrays["warm_start"] if arrays["warm_start"].size else None,
-        best=arrays["best"] if arrays["best"].size else None,
+        planner_state={
+            k.removeprefix("planner/"): v for k, v in arrays.items() if k.startswith("planner/")
+        },
     )

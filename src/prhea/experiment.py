@@ -34,7 +34,7 @@ import numpy as np
 from prhea.files import atomic_write_bytes
 from prhea.grid import Algo, ExperimentError, Grid, Job, jobs_of, load_grid
 from prhea.jobs import KINDS, JobInterruptedError
-from prhea.locks import locked
+from prhea.locks import LOCK_FILE, locked
 from prhea.play import save_trajectory
 from prhea.sim.mujoco import default_threads
 from prhea.stopping import STOP_SIGNALS, handling
@@ -86,12 +86,12 @@ def changed_jobs(jobs: list[Job], out: Path) -> dict[str, list[str]]:
         folder = out / job.key
         if not folder.exists():
             continue
-        saved = _saved_settings(folder)
+        saved, complete = _saved_settings(folder)
         wanted = job.settings()
         diffs = []
         for key in sorted(set(saved) | set(wanted)):
-            old, new = saved.get(key), wanted.get(key)
-            if key not in saved or old == new:
+            old, new = saved.get(key, SETTING_DEFAULTS.get(key)), wanted.get(key)
+            if old == new or (key not in saved and not complete):
                 continue
             if key == "episodes" and isinstance(old, int) and new > old:
                 continue
@@ -105,12 +105,17 @@ def _short(value: Any) -> str:
     return json.dumps(value, sort_keys=True) if isinstance(value, dict | list) else str(value)
 
 
-def _saved_settings(folder: Path) -> dict[str, Any]:
-    """What a job directory says it ran with: `job.json`, or for an older directory what
-    `results.json` and `train/config.json` record."""
+# Settings that job.json files written before they existed leave out, at their value then
+SETTING_DEFAULTS: dict[str, Any] = {"env_kwargs": {}}
+
+
+def _saved_settings(folder: Path) -> tuple[dict[str, Any], bool]:
+    """What a job directory says it ran with, and whether that is all its settings:
+    `job.json` (complete), or for an older directory what `results.json` and
+    `train/config.json` record (only the keys they hold can be checked)."""
     path = folder / JOB_FILE
     if path.exists():
-        return json.loads(path.read_text())
+        return json.loads(path.read_text()), True
     saved: dict[str, Any] = {}
     results = folder / "results.json"
     if results.exists():
@@ -126,7 +131,8 @@ def _saved_settings(folder: Path) -> dict[str, Any]:
         budget = saved_budget(folder)
         if budget is not None:
             saved["budget"] = budget
-    return saved
+        saved["env_kwargs"] = config.get("env_kwargs", {})
+    return saved, False
 
 
 def _open_jobs(jobs: list[Job], out: Path, force: bool) -> None:
@@ -255,7 +261,12 @@ def _run_job_in_worker(job: Job, out: str, experiment: str, threads: int) -> dic
 
 
 def _read_tree(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+    """A job folder's files by relative name (its lock file stays where it is)."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in folder.rglob("*")
+        if p.is_file() and p.name != LOCK_FILE
+    }
 
 
 def _write_tree(folder: Path, files: dict[str, bytes]) -> None:
@@ -265,8 +276,10 @@ def _write_tree(folder: Path, files: dict[str, bytes]) -> None:
         target = (folder / name).resolve()
         if Path(name).is_absolute() or not target.is_relative_to(root):
             raise ExperimentError(f"a job returned the file {name!r}, outside its {folder}")
-    for name, payload in files.items():
-        atomic_write_bytes(folder / name, payload)
+    # results.json last: it marks the job finished, so it must not land before its files
+    for name in sorted(files, key=lambda name: name == "results.json"):
+        if Path(name).name != LOCK_FILE:
+            atomic_write_bytes(folder / name, files[name])
 
 
 def _run_job_portable(

@@ -148,7 +148,7 @@ class Job:
             "generations": self.algo.generations if self.algo.kind != "ppo" else None,
             "planner": dict(sorted(self.algo.planner.items())),
             "train": dict(sorted(self.algo.train.items())),
-            **({"env_kwargs": dict(sorted(self.env_kwargs.items()))} if self.env_kwargs else {}),
+            "env_kwargs": dict(sorted(self.env_kwargs.items())),
         }
 
 

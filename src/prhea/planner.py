@@ -259,8 +259,24 @@ def _concatenate(first: Rollout, second: Rollout) -> Rollout:
 
 
 def available_memory() -> int:
-    """Bytes of physical memory free now (`os.sysconf`)."""
-    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    """Bytes of memory available now without swapping: Linux's MemAvailable, which counts
+    the page cache the kernel can reclaim (MemFree does not, and reads low on a machine that
+    has run a while); elsewhere the free pages (`os.sysconf`). `PRHEA_MEMORY_LIMIT` (bytes)
+    caps it, for a machine shared with other work."""
+    available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    available = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    limit = os.environ.get(MEMORY_LIMIT_VARIABLE, "").strip()
+    return min(available, int(limit)) if limit.isdigit() else available
+
+
+MEMORY_LIMIT_VARIABLE = "PRHEA_MEMORY_LIMIT"
 
 
 def memory_needed(

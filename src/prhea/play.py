@@ -78,15 +78,15 @@ StepCallback = Callable[[int, float, int, float], None]
 
 @dataclass(frozen=True)
 class PartialEpisode:
-    """An episode stopped part way: what it played, and the planner's warm start then."""
+    """An episode stopped part way: what it played, and what the planner's next cycle
+    starts from (`Planner.state_arrays()`: the warm start and the optimiser's carry)."""
 
     seed: int
     actions: np.ndarray
     rewards: np.ndarray
     sim_steps: int
     wall_s: float
-    warm_start: np.ndarray | None
-    best: np.ndarray | None
+    planner_state: dict[str, np.ndarray]
 
 
 class ReplayMismatchError(RuntimeError):
@@ -127,8 +127,8 @@ def play_episode(
     `on_step(step, running_return, sim_steps, sim_steps_per_s)` is called after each step;
     `on_frame()` after the reset and after each step (to record a video). `start` continues
     an episode saved part way (its actions are replayed in the env, which must give the
-    same rewards, then the planner's warm start is restored; the caller restores the
-    planner's generator); `on_partial(partial)` is called after each step with the
+    same rewards, then the planner's warm start and carry are restored; the caller restores
+    the planner's generator); `on_partial(partial)` is called after each step with the
     episode so far, for the caller to save when it sees fit.
     """
     env.reset(seed=seed)
@@ -142,7 +142,7 @@ def play_episode(
         replay_prefix(env, start, on_frame)
         actions, rewards = list(start.actions), [float(r) for r in start.rewards]
         sim_steps, wall_before = start.sim_steps, start.wall_s
-        planner.set_warm_start(start.warm_start, start.best)
+        planner.load_state_arrays(start.planner_state)
     started = time.perf_counter() - wall_before
     for step in range(len(actions), max_steps):
         plan = planner.plan(planner.model.capture(data))
@@ -161,17 +161,16 @@ def play_episode(
         if terminated or truncated:
             break
         if on_partial is not None:
-            warm, best = planner.warm_start()
+            elapsed = time.perf_counter() - started
             on_partial(
                 PartialEpisode(
                     seed,
                     np.array(actions),
                     np.array(rewards),
                     sim_steps,
-                    time.perf_counter() - started,
-                    warm,
-                    best,
-                )
+                    elapsed,
+                    planner.state_arrays(),
+                )  # fmt: skip
             )
     return Episode(
         seed=seed,

@@ -204,7 +204,15 @@ class Trainer:
         self.prior = LearnedPrior(
             self.learner.params, self.policy_rng, lambda: len(self.buffer) >= config.replay_start
         )
-        self.planner = Planner(self.model, config.planner_config(), self.planner_rng, self.prior)
+        try:  # the planner refuses settings that would not fit in memory
+            self.planner = Planner(
+                self.model, config.planner_config(), self.planner_rng, self.prior
+            )
+        except BaseException:
+            self.model.close()
+            self.learner.close()
+            self.env.close()
+            raise
         self._writer = None
         self._lock: DirectoryLock | None = None  # held by create() and resume() until close()
         self._curve_drawn = -math.inf
@@ -290,8 +298,12 @@ class Trainer:
                 stacklevel=2,
             )
         trainer = cls(config, run_dir, threads, learner)
-        checkpoint.check_task(header, config.env_id, trainer.obs_dim, trainer.action_dim)
-        trainer._load_state(header, arrays)
+        try:
+            checkpoint.check_task(header, config.env_id, trainer.obs_dim, trainer.action_dim)
+            trainer._load_state(header, arrays)
+        except BaseException:
+            trainer.close()
+            raise
         if budget is not None and trainer.config.total_budget < trainer.counters.sim_steps:
             done = trainer.counters.sim_steps
             trainer.close()
@@ -318,28 +330,30 @@ class Trainer:
         c, cfg = self.counters, self.config
         started, last_checkpoint = time.perf_counter(), time.perf_counter()
         wall_at_start, cycles_at_start = c.wall_s, c.cycles
-        with _stop_on_signals() as stop_requested:
-            while c.sim_steps < cfg.total_budget:
-                if (
-                    stop_after_cycles is not None
-                    and c.cycles - cycles_at_start >= stop_after_cycles
-                ):
-                    break
-                self._cycle()
-                c.wall_s = wall_at_start + time.perf_counter() - started
-                if progress is not None:
-                    progress(c, (c.sim_steps) / max(c.wall_s, 1e-9))
-                due = c.cycles % cfg.checkpoint_every_cycles == 0 or (
-                    time.perf_counter() - last_checkpoint > 60 * cfg.checkpoint_every_minutes
-                )
-                if stop_requested():
-                    break
-                if due:
-                    self.save()
-                    last_checkpoint = time.perf_counter()
-            self.save()  # under the flag too, so that a second signal cannot cut it short
-            self.draw_curve()
-        self.close()
+        try:
+            with _stop_on_signals() as stop_requested:
+                while c.sim_steps < cfg.total_budget:
+                    if (
+                        stop_after_cycles is not None
+                        and c.cycles - cycles_at_start >= stop_after_cycles
+                    ):
+                        break
+                    self._cycle()
+                    c.wall_s = wall_at_start + time.perf_counter() - started
+                    if progress is not None:
+                        progress(c, (c.sim_steps) / max(c.wall_s, 1e-9))
+                    due = c.cycles % cfg.checkpoint_every_cycles == 0 or (
+                        time.perf_counter() - last_checkpoint > 60 * cfg.checkpoint_every_minutes
+                    )
+                    if stop_requested():
+                        break
+                    if due:
+                        self.save()
+                        last_checkpoint = time.perf_counter()
+                self.save()  # under the flag too, so that a second signal cannot cut it short
+                self.draw_curve()
+        finally:  # an error in a cycle must not keep the lock, threads or env
+            self.close()
         return c
 
     def _cycle(self) -> None:
@@ -436,6 +450,7 @@ class Trainer:
             self._writer = None
         self.model.close()
         self.learner.close()
+        self.env.close()
         if self._lock is not None:
             self._lock.release()
             self._lock = None

@@ -30,7 +30,13 @@ def make_forward_model(
         raise UnsupportedEnvError(f"{type(unwrapped).__name__} has no MuJoCo state; {SUPPORTED}")
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
-    task = native_task(unwrapped)
+    try:
+        task = native_task(unwrapped)
+    except (TypeError, ValueError) as exc:  # e.g. an env keyword of the wrong shape
+        name = unwrapped.spec.id if unwrapped.spec else type(unwrapped).__name__
+        raise UnsupportedEnvError(
+            f"{name}'s settings do not fit its task ({type(exc).__name__}: {exc})"
+        ) from None
     if backend == "env-copy" or task is None:
         if backend not in ("auto", "env-copy"):
             raise UnsupportedEnvError(f"backend {backend!r} needs a native task; {SUPPORTED}")

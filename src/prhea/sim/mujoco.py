@@ -79,7 +79,7 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
             raise UnsupportedEnvError(
                 f"unknown environment {env_id!r} ({message}); {SUPPORTED}"
             ) from None
-        except (TypeError, ValueError, OSError) as exc:  # keyword arguments it does not take
+        except Exception as exc:  # keyword arguments it does not take, or values it chokes on
             if not kwargs:
                 raise
             given = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
