@@ -192,6 +192,8 @@ def test_predictive_sampling_evaluates_the_nominal_once_and_keeps_the_best():
         ({"optimizer": "icem", "noise_beta": -1.0}, "noise beta"),
         ({"optimizer": "nope"}, "unknown optimizer"),
         ({"knots": 0}, "knots"),
+        ({"knots": 2.5}, "knots must be an integer"),
+        ({"optimizer": "icem", "elites": 3.0}, "elites must be an integer"),
         ({"knots": 21}, "knots"),
         ({"interpolation": "cubic"}, "--interpolation needs --knots"),
         ({"knots": 1, "interpolation": "linear"}, "at least 2 knots"),

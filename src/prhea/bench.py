@@ -4,7 +4,8 @@ All three are measured in one run, on the states of a real RHEA episode, in simu
 per second (one simulator step is one env step, `frame_skip` MuJoCo steps):
 - planner: full RHEA cycles (CMA-ES, forward model, rewards, fitness);
 - raw MuJoCo: `mujoco.rollout` of the same number of NP x H sequences with the same threads,
-  no rewards, no optimiser: the ceiling;
+  no rewards, no optimiser: the ceiling (random sequences of the planner's parametrisation:
+  per-step Gaussian actions, or interpolated knots);
 - Gymnasium loop: what the paper's original did, `set_state(qpos, qvel)` then `env.step` for
   each individual, one thread, stopping at terminal states.
 The three are interleaved state by state so that machine noise hits them alike.
@@ -142,12 +143,16 @@ def run_bench(
     loop_env.reset(seed=seed)
     rng = np.random.default_rng(seed + 1)
     shape = (planner.population_size, horizon, model.action_dim)
-    span = model.action_high - model.action_low
-    center = (model.action_high + model.action_low) / 2
+    controls = planner.controls
+    span = controls.high - controls.low
+    center = (controls.high + controls.low) / 2
 
     def random_sequences() -> np.ndarray:
-        actions = center + 0.3 * span * rng.standard_normal(shape)
-        return np.clip(actions, model.action_low, model.action_high)
+        """Random vectors of the planner's parametrisation as actions (per step: Gaussian
+        actions; over knots: interpolated, as smooth as the planner's, whose physics costs
+        more per step)."""
+        params = center + 0.3 * span * rng.standard_normal((shape[0], controls.dim))
+        return controls.actions(np.clip(params, controls.low, controls.high))
 
     totals = {"planner": [0, 0.0], "raw": [0, 0.0], "gym": [0, 0.0]}
     simulate_seconds = 0.0

@@ -88,6 +88,10 @@ class PlannerConfig:
             )
         if self.knots is None and self.interpolation != "zero":
             raise ValueError("--interpolation needs --knots")
+        if self.knots is not None and (
+            isinstance(self.knots, bool) or not isinstance(self.knots, int)
+        ):
+            raise ValueError(f"knots must be an integer, got {self.knots!r}")
         if self.knots is not None and not 1 <= self.knots <= self.horizon:
             raise ValueError(f"knots must be between 1 and the horizon {self.horizon}")
         if self.knots is not None and self.interpolation != "zero" and self.knots < 2:

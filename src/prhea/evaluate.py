@@ -23,7 +23,7 @@ import numpy as np
 from prhea.config import PlannerConfig
 from prhea.files import atomic_write_bytes
 from prhea.planner import Planner
-from prhea.play import Episode, PartialEpisode, StepCallback, play_episode
+from prhea.play import Episode, PartialEpisode, StepCallback, episode_limit, play_episode
 from prhea.prior import LearnedPrior
 from prhea.sim import make_env, make_forward_model
 
@@ -74,8 +74,7 @@ class PlannerAgent:
 
     @property
     def episode_limit(self) -> int:
-        spec = self.env.spec
-        return spec.max_episode_steps if spec and spec.max_episode_steps else 1000
+        return episode_limit(self.env)
 
     def planner(self, rng: np.random.Generator) -> Planner:
         """A planner drawing from `rng`, with the prior (drawing from it too) for p-RHEA."""

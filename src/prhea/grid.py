@@ -152,6 +152,17 @@ class Job:
         }
 
 
+def grid_from_json(data: dict[str, Any]) -> Grid:
+    """The `Grid` that `dataclasses.asdict` wrote (an experiment's `grid.json`)."""
+    algos = tuple(
+        Algo(**{**a, "tasks": tuple(a["tasks"]) if a.get("tasks") is not None else None})
+        for a in data["algos"]
+    )
+    return Grid(
+        **{**data, "tasks": tuple(data["tasks"]), "seeds": tuple(data["seeds"]), "algos": algos}
+    )
+
+
 def _for_task(values: PerTask, task: str) -> Any:
     if task in values:
         return values[task]

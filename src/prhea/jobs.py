@@ -12,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Protocol
 
+from prhea import grid
 from prhea.grid import Job
 
 
@@ -93,3 +94,4 @@ class PPOKind:
 
 
 KINDS: dict[str, JobKind] = {"rhea": RHEAKind(), "prhea": PRHEAKind(), "ppo": PPOKind()}
+assert tuple(KINDS) == grid.KINDS  # the names a grid file may give, one kind each

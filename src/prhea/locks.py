@@ -59,10 +59,14 @@ class DirectoryLock:
         os.close(fd)  # closing the last descriptor releases the flock
 
     def remove(self) -> None:
-        """After `release()`: delete the lock file, and the folders the lock made if nothing
-        else is in them."""
+        """Release the lock and delete its file, and the folders the lock made if nothing
+        else is in them. The file goes while the lock is still held, so that no other
+        process can hold the old file while a newcomer locks a new one."""
+        if self._fd is not None:
+            with contextlib.suppress(OSError):
+                (self.folder / LOCK_FILE).unlink()
+        self.release()
         with contextlib.suppress(OSError):
-            (self.folder / LOCK_FILE).unlink()
             for folder in self._created:  # innermost first
                 folder.rmdir()
 

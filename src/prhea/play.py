@@ -76,6 +76,13 @@ class Episode:
 StepCallback = Callable[[int, float, int, float], None]
 
 
+def episode_limit(env: gym.Env | None, spec=None) -> int:
+    """The steps an episode of `env` (or of an env with `spec`) may last: its TimeLimit,
+    else the paper's 1000."""
+    spec = spec if env is None else env.spec
+    return spec.max_episode_steps if spec and spec.max_episode_steps else 1000
+
+
 @dataclass(frozen=True)
 class PartialEpisode:
     """An episode stopped part way: what it played, and what the planner's next cycle

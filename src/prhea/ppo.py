@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from prhea.files import atomic_write_bytes
-from prhea.play import Episode, StepCallback
+from prhea.play import Episode, StepCallback, episode_limit
 from prhea.sim import make_env
 
 FILENAME = "ppo.npz"
@@ -250,8 +250,7 @@ class PPOAgent:
 
     @property
     def episode_limit(self) -> int:
-        spec = self.env.spec
-        return spec.max_episode_steps if spec and spec.max_episode_steps else 1000
+        return episode_limit(self.env)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The deterministic action for a raw observation (normalised as in training)."""

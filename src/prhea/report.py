@@ -14,7 +14,7 @@ import numpy as np
 from prhea.config import default_budget
 from prhea.experiment import duration_text, saved_budget, training_progress
 from prhea.files import atomic_write_bytes, save_png
-from prhea.grid import PPO_BUDGET, Algo, Grid, jobs_of
+from prhea.grid import PPO_BUDGET, Grid, grid_from_json, jobs_of
 
 # The paper's numbers (its -v2 tasks, Tables I and II), for reference beside ours. The
 # paper's PPO2 is OpenAI Baselines' published result at 1M env steps; prhea's PPO column is
@@ -70,44 +70,41 @@ class ReportError(ValueError):
 
 
 def load_results(experiment: Path) -> list[dict]:
-    """Finished jobs' results, in the grid's order of tasks and algorithms where known."""
+    """Finished jobs' results, in the grid's order of tasks, algorithms and seeds, and only
+    the grid's jobs where it is known (`grid.json`): a directory of a job since removed from
+    the grid does not count."""
     results = [json.loads(p.read_text()) for p in sorted(experiment.glob("*/*/seed*/results.json"))]
+    grid = load_grid_json(experiment)
+    if grid is not None:
+        keys = [job.key for job in jobs_of(grid)]
+        place = {key: i for i, key in enumerate(keys)}
+        results = [r for r in results if _key(r) in place]
+        results.sort(key=lambda r: place[_key(r)])
     if not results:
         raise ReportError(f"{experiment} holds no finished jobs (no */*/seed*/results.json)")
-    grid_file = experiment / "grid.json"
-    if grid_file.exists():
-        grid = json.loads(grid_file.read_text())
-        tasks = {t: i for i, t in enumerate(grid["tasks"])}
-        algos = {a["name"]: i for i, a in enumerate(grid["algos"])}
-        results.sort(key=lambda r: (tasks.get(r["task"], 99), algos.get(r["algo"], 99), r["seed"]))
     return results
+
+
+def _key(result: dict) -> str:
+    return f"{result['task']}/{result['algo']}/seed{result['seed']}"
+
+
+def load_grid_json(experiment: Path) -> Grid | None:
+    path = experiment / "grid.json"
+    return grid_from_json(json.loads(path.read_text())) if path.exists() else None
 
 
 def grid_order(experiment: Path) -> tuple[list[str], list[str]] | None:
     """The grid's tasks and algorithm names in its file's order (from `grid.json`)."""
-    path = experiment / "grid.json"
-    if not path.exists():
-        return None
-    data = json.loads(path.read_text())
-    return list(data["tasks"]), [a["name"] for a in data["algos"]]
+    grid = load_grid_json(experiment)
+    return None if grid is None else (list(grid.tasks), [a.name for a in grid.algos])
 
 
 def unfinished_jobs(experiment: Path) -> list[dict]:
     """The settings of the grid's jobs (its `grid.json`) that have no results yet."""
-    path = experiment / "grid.json"
-    if not path.exists():
+    grid = load_grid_json(experiment)
+    if grid is None:
         return []
-    data = json.loads(path.read_text())
-    algos = []
-    for a in data["algos"]:
-        a = dict(a)
-        if a.get("tasks") is not None:
-            a["tasks"] = tuple(a["tasks"])
-        algos.append(Algo(**a))
-    grid = Grid(
-        **{**data, "tasks": tuple(data["tasks"]), "seeds": tuple(data["seeds"]),
-           "algos": tuple(algos)}
-    )  # fmt: skip
     return [
         job.settings()
         for job in jobs_of(grid)

@@ -20,6 +20,7 @@ import numpy as np
 from prhea.config import default_budget
 from prhea.grid import Job
 from prhea.optim.cmaes import paper_population_size
+from prhea.play import episode_limit
 
 
 @dataclass(frozen=True)
@@ -42,11 +43,6 @@ class JobFiles:
     trained: int
     played: tuple[int, ...]
     wall_s: float
-
-
-def _episode_limit(job: Job, spec: Any) -> int:
-    """The steps an evaluation episode of `job` may last (`spec`: the env's)."""
-    return job.max_steps or (spec.max_episode_steps if spec else None) or 1000
 
 
 @functools.cache
@@ -78,7 +74,7 @@ def job_cost(job: Job, folder: Path | None = None) -> JobCost:
     (a planner's: limit x NG x NP x H; PPO's: one env step per step). PPO's training counts
     its env steps like simulator steps, which underrates its network updates' cost."""
     action_dim, spec, _ = _task_facts(job.task)
-    limit = _episode_limit(job, spec)
+    limit = job.max_steps or episode_limit(None, spec)
     if job.algo.kind == "ppo":
         episode_bound = limit
     else:

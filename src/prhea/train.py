@@ -240,8 +240,9 @@ class Trainer:
                 raise FileExistsError(f"{run_dir} already holds a run; use --resume {run_dir}")
             trainer = cls(config, run_dir, threads, learner)
         except BaseException:
-            lock.release()
-            if not existed:  # a run refused before it started leaves no directory behind
+            if existed:
+                lock.release()
+            else:  # a run refused before it started leaves no directory behind
                 lock.remove()
             raise
         trainer._lock = lock

@@ -48,6 +48,8 @@ class ICEMConfig:
 
     def __post_init__(self) -> None:
         positive("sigma scale", self.sigma_scale)
+        if isinstance(self.elites, bool) or not isinstance(self.elites, int):
+            raise ValueError(f"elites must be an integer, got {self.elites!r}")
         if self.elites < 1:
             raise ValueError(f"elites must be >= 1, got {self.elites}")
         if not 0 <= self.noise_beta <= 4:
