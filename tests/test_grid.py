@@ -283,3 +283,28 @@ def test_a_partial_episode_that_does_not_replay_is_refused(tmp_path):
         pytest.raises(CheckpointError, match="played with other settings"),
     ):
         agent.play_resumable(partial, 3, 6)
+
+
+def test_a_partial_episode_of_the_earlier_format_goes_on(tmp_path):
+    """Partial episodes saved before they recorded their setup and the optimiser's carry
+    (warm_start and best only) still continue, to the uninterrupted episode's result."""
+    import io
+    import json
+
+    from prhea.config import PlannerConfig
+    from prhea.evaluate import PlannerAgent
+
+    partial = tmp_path / "episode0.partial.npz"
+    with PlannerAgent("Hopper-v5", PlannerConfig(horizon=4, generations=2), threads=1) as agent:
+        whole = agent.play(seed=3, max_steps=10)
+        with pytest.raises(KeyboardInterrupt):
+            agent.play_resumable(partial, 3, 10, on_step=_stop_at(5), every_s=0)
+        with np.load(partial) as f:
+            header = json.loads(f["header"].tobytes())
+            del header["setup"]
+            old = {k.removeprefix("planner/"): f[k] for k in f.files if k != "header"}
+        buffer = io.BytesIO()
+        np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **old)
+        partial.write_bytes(buffer.getvalue())
+        resumed = agent.play_resumable(partial, 3, 10)
+    np.testing.assert_array_equal(resumed.actions, whole.actions)

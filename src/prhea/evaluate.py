@@ -193,7 +193,9 @@ def load_partial(
         raise CheckpointError(f"partial episode {path} is unreadable ({exc}); delete it") from None
     if header["seed"] != seed:
         raise CheckpointError(f"partial episode {path} is of seed {header['seed']}, not {seed}")
-    if setup is not None and header.get("setup") != json.loads(json.dumps(setup)):
+    # a file from before partial episodes recorded their setup is taken as it is
+    saved_setup = header.get("setup", json.loads(json.dumps(setup)))
+    if setup is not None and saved_setup != json.loads(json.dumps(setup)):
         raise CheckpointError(
             f"partial episode {path} was played with other settings; delete it to replay it"
         )
@@ -204,7 +206,9 @@ def load_partial(
         rewards=rewards,
         sim_steps=int(header["sim_steps"]),
         wall_s=float(header["wall_s"]),
-        planner_state={
-            k.removeprefix("planner/"): v for k, v in arrays.items() if k.startswith("planner/")
+        planner_state={  # (files from before the optimisers' carry hold warm_start and best)
+            k.removeprefix("planner/"): v
+            for k, v in arrays.items()
+            if k.startswith("planner/") or k in ("warm_start", "best")
         },
     )
