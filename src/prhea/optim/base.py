@@ -121,6 +121,13 @@ class Box:
     def from_unit(self, y: np.ndarray) -> np.ndarray:
         return np.clip(self.center + self.half * y, self.low, self.high)
 
+    def carried(self, carry: Carry | None, name: str, rows: int | None = None) -> np.ndarray:
+        """The carried vector(s) `name` in unit coordinates; where the carry has none, the
+        middle of the box (one vector, or `rows` = 0 vectors)."""
+        if carry and name in carry:
+            return self.to_unit(carry[name])
+        return np.zeros(len(self.center) if rows is None else (rows, len(self.center)))
+
 
 def order(fitness: np.ndarray) -> np.ndarray:
     """Indices from best to worst; NaN counts as the worst fitness."""

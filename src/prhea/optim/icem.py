@@ -108,10 +108,9 @@ class ICEM:
         self.config = config or ICEMConfig()
 
     def init(self, problem: Problem, carry: Carry | None = None) -> ICEMState:
-        carry = carry or {}
         box = Box(problem)
-        mean = box.to_unit(carry["mean"]) if "mean" in carry else np.zeros(problem.dim)
-        elites = box.to_unit(carry["elites"]) if "elites" in carry else np.zeros((0, problem.dim))
+        mean = box.carried(carry, "mean")
+        elites = box.carried(carry, "elites", rows=0)
         std = np.full(problem.dim, 2 * self.config.sigma_scale)  # reset every cycle
         return ICEMState(box, problem, mean, std, elites)
 

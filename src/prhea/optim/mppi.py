@@ -63,9 +63,8 @@ class MPPI:
         self.config = config or MPPIConfig()
 
     def init(self, problem: Problem, carry: Carry | None = None) -> MPPIState:
-        carry = carry or {}
         box = Box(problem)
-        mean = box.to_unit(carry["mean"]) if "mean" in carry else np.zeros(problem.dim)
+        mean = box.carried(carry, "mean")
         return MPPIState(box, problem, mean)
 
     def ask(

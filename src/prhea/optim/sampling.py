@@ -46,9 +46,8 @@ class PredictiveSampling:
         self.config = config or PredictiveSamplingConfig()
 
     def init(self, problem: Problem, carry: Carry | None = None) -> PredictiveSamplingState:
-        carry = carry or {}
         box = Box(problem)
-        nominal = box.to_unit(carry["nominal"]) if "nominal" in carry else np.zeros(problem.dim)
+        nominal = box.carried(carry, "nominal")
         return PredictiveSamplingState(box, problem, nominal)
 
     def ask(
