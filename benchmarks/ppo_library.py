@@ -41,53 +41,30 @@ def main() -> None:
 
         activation = nn.relu
     env = VecNormalize(DummyVecEnv([lambda: gym.make(args.env)]))
-    model = (
-        PPO(
-            "MlpPolicy",
-            env,
-            n_steps=512,
-            batch_size=32,
-            gamma=0.999,
-            learning_rate=9.80828e-05,
-            ent_coef=0.00229519,
-            clip_range=0.2,
-            n_epochs=5,
-            gae_lambda=0.99,
-            max_grad_norm=0.7,
-            vf_coef=0.835671,
-            policy_kwargs=dict(
-                log_std_init=-2,
-                ortho_init=False,
-                activation_fn=activation,
-                net_arch=dict(pi=[256, 256], vf=[256, 256]),
-            ),
-            seed=0,
-            verbose=0,
-            device="cpu",
-        )
-        if args.lib == "sb3"
-        else PPO(
-            "MlpPolicy",
-            env,
-            n_steps=512,
-            batch_size=32,
-            gamma=0.999,
-            learning_rate=9.80828e-05,
-            ent_coef=0.00229519,
-            clip_range=0.2,
-            n_epochs=5,
-            gae_lambda=0.99,
-            max_grad_norm=0.7,
-            vf_coef=0.835671,
-            policy_kwargs=dict(
-                log_std_init=-2,
-                ortho_init=False,
-                activation_fn=activation,
-                net_arch=dict(pi=[256, 256], vf=[256, 256]),
-            ),
-            seed=0,
-            verbose=0,
-        )
+    # the Zoo's Hopper settings; SBX's PPO takes no device argument (JAX picks the CPU here)
+    device = {"device": "cpu"} if args.lib == "sb3" else {}
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=512,
+        batch_size=32,
+        gamma=0.999,
+        learning_rate=9.80828e-05,
+        ent_coef=0.00229519,
+        clip_range=0.2,
+        n_epochs=5,
+        gae_lambda=0.99,
+        max_grad_norm=0.7,
+        vf_coef=0.835671,
+        policy_kwargs=dict(
+            log_std_init=-2,
+            ortho_init=False,
+            activation_fn=activation,
+            net_arch=dict(pi=[256, 256], vf=[256, 256]),
+        ),
+        seed=0,
+        verbose=0,
+        **device,
     )
     model.learn(1024)  # warm-up: first-call compilation (SBX's jit) and allocations
     started, cpu = time.perf_counter(), time.process_time()
