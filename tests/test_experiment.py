@@ -269,6 +269,40 @@ def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
     assert "| not finished yet (1 job) | 439 +- 82 |" in text
 
 
+def test_budget_tables_rank_algorithms_with_their_steps_per_executed_action():
+    from prhea.report import budget_tables
+
+    def result(task, algo, kind, episodes, **extra):
+        episodes = [{"return": r, "length": n, "sim_steps": s} for r, n, s in episodes]
+        return dict(
+            task=task, algo=algo, kind=kind, seed=0, horizon=20, generations=20,
+            episodes=episodes, **extra,
+        )  # fmt: skip
+
+    results = [
+        result("Hopper-v5", "cmaes", "rhea", [(300.0, 100, 640_000), (340.0, 300, 1_920_000)]),
+        result(
+            "Hopper-v5", "mppi", "rhea", [(900.0, 200, 1_280_000)], planner={"optimizer": "mppi"}
+        ),
+        result("Swimmer-v5", "ppo", "ppo", [(50.0, 1000, 0)], budget=1_000_000),
+    ]
+    waiting = dict(result("Swimmer-v5", "cmaes", "rhea", []))
+    text = budget_tables(results, unfinished=[waiting])
+    hopper = text.split("### Hopper-v5")[1].split("###")[0].splitlines()
+    rows = [line for line in hopper if line.startswith("| ") and "algorithm" not in line]
+    # best mean return first; 2.56M steps over 400 actions; the optimiser in the settings
+    assert (
+        rows[0] == "| mppi | rhea H=20 NG=20 optimizer=mppi | 900.0 +- 0.0 (1 seed, 1 episode) "
+        "| 6,400 | 200 | 0 |"
+    )
+    assert rows[1].startswith(
+        "| cmaes | rhea H=20 NG=20 | 320.0 +- 20.0 (1 seed, 2 episodes) | 6,400 | 200 |"
+    )
+    swimmer = text.split("### Swimmer-v5")[1]
+    assert "| 50.0 +- 0.0 (1 seed, 1 episode) | 0 | 1000 |" in swimmer  # PPO plans nothing
+    assert "| cmaes | rhea H=20 NG=20 | not finished yet |" in swimmer
+
+
 def test_sigterm_stops_the_grid_and_its_running_training(tmp_path):
     """A batch system's SIGTERM to `prhea experiment` stops it like Ctrl-C: the running
     training checkpoints (for a rerun to resume) and no worker goes on, also when another

@@ -452,7 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Write into the experiment directory (or --out DIR): tables.md (Tables "
         "I and II in the paper's layout, ours beside the paper's number where the grid's "
         "settings match, then every algorithm of the grid: mean +- std over all evaluation "
-        "episodes of all seeds, and the jobs' time), scores.png (the same as bars), "
+        "episodes of all seeds; per task every algorithm with its simulator steps per executed "
+        "action, best first; and the jobs' time), scores.png (the same as bars), budget.png "
+        "(return against simulator steps per executed action), "
         "curves.png (Figure 2: training curves), reward_trace.png (Figure 3: rewards over "
         "one episode) and videos/ (one MP4 per task and algorithm, replayed from the saved "
         "actions and rendered offscreen; MUJOCO_GL defaults to egl).",

@@ -232,6 +232,106 @@ def tables(
     return "\n\n".join([note, *sections]) + "\n"
 
 
+def steps_per_action(runs: list[dict]) -> float:
+    """Simulator steps spent planning per executed action, over all episodes of `runs` (0
+    for a policy that does not plan, such as PPO)."""
+    steps = sum(e["sim_steps"] for r in runs for e in r["episodes"])
+    actions = sum(e["length"] for r in runs for e in r["episodes"])
+    return steps / max(actions, 1)
+
+
+def budget_tables(
+    results: list[dict],
+    unfinished: list[dict] | None = None,
+    order: tuple[list[str], list[str]] | None = None,
+) -> str:
+    """Markdown: per task, every algorithm of the grid with its return (mean +- std over all
+    evaluation episodes of all seeds), the simulator steps it spent per executed action,
+    its mean episode length and the wall time of an episode, best return first."""
+    unfinished = unfinished or []
+    tasks = list(dict.fromkeys([r["task"] for r in results] + [u["task"] for u in unfinished]))
+    if order is not None:
+        tasks.sort(key=lambda t: order[0].index(t) if t in order[0] else len(order[0]))
+    sections = [
+        "## Return against simulator budget",
+        "",
+        "Per task, every algorithm, best mean return first. Simulator steps per executed "
+        "action: the steps the planner simulated over all episodes, divided by the actions "
+        "the env executed (0 for a policy that does not plan).",
+    ]
+    for task in tasks:
+        rows = []
+        algos = dict.fromkeys(r["algo"] for r in results + unfinished if r["task"] == task)
+        for algo in algos:
+            runs = _runs(results, task, algo)
+            waiting = len(_runs(unfinished, task, algo))
+            setting = _settings(algo, (runs or _runs(unfinished, task, algo))[0])
+            setting = setting.removeprefix(f"{algo}: ")
+            if not runs:
+                rows.append((-math.inf, f"| {algo} | {setting} | not finished yet | - | - | - |"))
+                continue
+            returns = _returns(runs)
+            episodes = [e for r in runs for e in r["episodes"]]
+            length = np.mean([e["length"] for e in episodes])
+            wall = np.mean([e.get("wall_s", 0.0) for e in episodes])
+            more = f"; {_count(waiting, 'more job')} not finished" if waiting else ""
+            rows.append(
+                (
+                    float(returns.mean()),
+                    f"| {algo} | {setting} | {returns.mean():.1f} +- {returns.std():.1f} "
+                    f"({_count(len(runs), 'seed')}, {_count(returns.size, 'episode')}{more}) "
+                    f"| {steps_per_action(runs):,.0f} | {length:.0f} | {wall:,.0f} |",
+                )
+            )
+        rows.sort(key=lambda row: -row[0])
+        sections += [
+            "",
+            f"### {task}",
+            "",
+            "| algorithm | settings | return | simulator steps per executed action "
+            "| episode length | wall s per episode |",
+            "|---|---|---|---|---|---|",
+            *[line for _, line in rows],
+        ]
+    return "\n".join(sections) + "\n"
+
+
+def budget_figure(results: list[dict], out: Path) -> None:
+    """Return against simulator steps per executed action: per task, one point per
+    algorithm (mean +- std over its evaluation episodes), x on a log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(r["task"] for r in results))
+    algos = list(dict.fromkeys(r["algo"] for r in results))
+    markers = "osD^vP*Xhp<>"
+    fig, axes = _panels(plt, len(tasks), (5.5, 4))
+    for ax, task in zip(axes, tasks, strict=True):
+        for i, algo in enumerate(algos):
+            runs = _runs(results, task, algo)
+            if not runs:
+                continue
+            returns = _returns(runs)
+            x = max(steps_per_action(runs), 1.0)  # a policy (0 steps) sits at the left edge
+            ax.errorbar(
+                x, returns.mean(), yerr=returns.std(), fmt=markers[i // 10 % len(markers)],
+                color=f"C{i % 10}", capsize=3, ms=6, label=algo,
+            )  # fmt: skip
+        ax.set_xscale("log")
+        ax.set_title(f"{task}: return against planning budget")
+        ax.set_xlabel("simulator steps per executed action (1: a policy, no planning)")
+        ax.set_ylabel("episode return (env reward)")
+        ax.grid(alpha=0.3, which="both")
+    handles: dict[str, Any] = {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(label, handle)
+    fig.legend(list(handles.values()), list(handles), loc="outside right upper", fontsize="small")
+    save_png(fig, out)
+
+
 def _settings(algo: str, result: dict) -> str:
     if result["kind"] == "ppo":
         steps = _millions([result.get("budget", PPO_BUDGET)])
@@ -476,11 +576,16 @@ def write_report(
             f"HalfCheetah, Humanoid and Swimmer).\n\n" + cost
         )
     unfinished = unfinished_jobs(experiment)
-    text = "# Results\n\n" + tables(results, budgets, unfinished, grid_order(experiment))
+    order = grid_order(experiment)
+    text = "# Results\n\n" + tables(results, budgets, unfinished, order)
+    text += "\n" + budget_tables(results, unfinished, order)
+    text += "\n![Return against simulator steps per executed action](budget.png)\n"
     text += "\n" + cost
     atomic_write_bytes(written[0], text.encode())
     scores(results, out / "scores.png")
     written.append(out / "scores.png")
+    budget_figure(results, out / "budget.png")
+    written.append(out / "budget.png")
     if curves(experiment, results, out / "curves.png"):
         written.append(out / "curves.png")
     task = trace_task if any(r["task"] == trace_task for r in results) else results[0]["task"]
