@@ -201,6 +201,34 @@ def test_time_left_from_the_jobs_files(tmp_path):
     assert time_left.seconds(slots=2) == 0.0  # all finished
 
 
+def test_time_left_weighs_ppo_training_by_its_own_wall_time_per_step(tmp_path):
+    from prhea.experiment import Algo, Job, TimeLeft
+    from prhea.timeleft import PPO_STEP_SECONDS
+
+    rhea = Job("Hopper-v5", Algo("r", "rhea", horizon=5, generations=2), 0, 1, 10)
+    ppo = [Job("Hopper-v5", Algo("ppo", "ppo", budget={"*": 1000}), seed, 1, 10) for seed in (0, 1)]
+    time_left = TimeLeft([rhea, *ppo], tmp_path)
+    w = time_left.step_seconds["Hopper-v5"]
+    _, left = time_left.work()
+    # before any PPO training is recorded: the benchmark's wall seconds per step, at speed 1
+    assert left[ppo[0].key] == pytest.approx(1000 * PPO_STEP_SECONDS + 10 * w)
+    # the planner played 300 steps in 10 s (30 w/s); PPO seed 0 trained 400 steps in 8 s
+    (tmp_path / rhea.key / "episodes").mkdir(parents=True)
+    episode = {"sim_steps": 300, "wall_s": 10.0}
+    (tmp_path / rhea.key / "episodes" / "episode0.json").write_text(json.dumps(episode))
+    (tmp_path / ppo[0].key / "train").mkdir(parents=True)
+    (tmp_path / ppo[0].key / "train" / "progress.csv").write_text(
+        "sim_steps,executed_steps,wall_s\n400,400,8.0\n"
+    )
+    _, left = time_left.work()
+    ppo_step = 8.0 / 400 * 30 * w  # 0.02 s per step, as work at the planners' speed
+    assert left[ppo[0].key] == pytest.approx(600 * ppo_step + 10 * w)
+    assert left[ppo[1].key] == pytest.approx(1000 * ppo_step + 10 * w)
+    # at the grid's speed, seed 1's training reads 1000 x 0.02 s = 20 s
+    assert time_left.recorded_speed() == pytest.approx(30 * w)
+    assert 1000 * ppo_step / time_left.recorded_speed() == pytest.approx(20.0)
+
+
 @pytest.mark.parametrize(
     ("seconds", "text"),
     [(math.nan, "?"), (4.4, "4 s"), (89.4, "89 s"), (90, "2 min"), (5399, "90 min"),

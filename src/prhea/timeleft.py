@@ -71,8 +71,9 @@ def _task_facts(task: str) -> tuple[int, Any, float]:
 def job_cost(job: Job, folder: Path | None = None) -> JobCost:
     """The simulator steps `job` will spend at most: its training budget (the one saved in
     `folder`'s training run once there is one, which a resumed run keeps) and its episodes
-    (a planner's: limit x NG x NP x H; PPO's: one env step per step). PPO's training counts
-    its env steps like simulator steps, which underrates its network updates' cost."""
+    (a planner's: limit x NG x NP x H; PPO's: one env step per step). PPO's training steps
+    are weighed apart (`TimeLeft.ppo_step_work`): their network updates cost far more than
+    the physics."""
     action_dim, spec, _ = _task_facts(job.task)
     limit = job.max_steps or episode_limit(None, spec)
     if job.algo.kind == "ppo":
@@ -143,6 +144,10 @@ def training_progress(run_dir: Path) -> tuple[int, float]:
 
 JobRow = tuple[Job, JobFiles, float]  # a job, its files, its unplayed episodes' expected steps
 
+# Wall seconds per PPO training step before a grid's own PPO jobs record any: SB3's `learn`
+# ran at 791 env steps/s on the Zoo's Hopper settings, one core (benchmarks/ppo_library.py).
+PPO_STEP_SECONDS = 1 / 791
+
 
 class TimeLeft:
     """A grid's time left, from its jobs' files.
@@ -155,7 +160,11 @@ class TimeLeft:
     time, one job at a time; it is steadier than the rate of the last minutes, which moves in
     steps of whole training or evaluation episodes. The time left is the work left at that
     speed on each of `slots` workers, but no less than the largest job's work left on one,
-    which is how a grid ends."""
+    which is how a grid ends.
+
+    PPO's training steps cost mostly network updates, not physics: each weighs the wall
+    seconds a PPO training step has taken in this grid so far, converted into work at the
+    planners' recorded speed (`ppo_step_work`)."""
 
     def __init__(self, jobs: list[Job], out: Path) -> None:
         self.jobs, self.out = jobs, out
@@ -174,18 +183,37 @@ class TimeLeft:
     def work(self, rows: list[JobRow] | None = None) -> tuple[float, dict[str, float]]:
         """(work done, each job's work left), in seconds of raw MuJoCo on one core, from
         `rows` (`jobs_files()`, read now if not given)."""
+        rows = rows if rows is not None else self.jobs_files()
+        ppo = self.ppo_step_work(rows)
         done, left = 0.0, {}
-        for job, files, per_episode in rows if rows is not None else self.jobs_files():
+        for job, files, per_episode in rows:
             cost, weight = self.costs[job.key], self.step_seconds[job.task]
+            train_weight = ppo if job.algo.kind == "ppo" else weight
             trained = min(files.trained, cost.training)
-            done += weight * (trained + sum(files.played))
+            done += train_weight * trained + weight * sum(files.played)
             episodes_left = max(0, cost.episodes - len(files.played))
             left[job.key] = (
                 0.0
                 if files.finished
-                else weight * (cost.training - trained + episodes_left * per_episode)
+                else train_weight * (cost.training - trained) + weight * episodes_left * per_episode
             )
         return done, left
+
+    def ppo_step_work(self, rows: list[JobRow]) -> float:
+        """The work of one PPO training step: the wall seconds per step of the grid's PPO
+        trainings so far (`PPO_STEP_SECONDS` before any), times the planners' recorded
+        speed (work per wall second; 1 before they record any), so that a PPO job's time
+        left reads at the grid's speed."""
+        ppo = [files for job, files, _ in rows if job.algo.kind == "ppo" and files.trained]
+        steps, wall = sum(f.trained for f in ppo), sum(f.wall_s for f in ppo)
+        per_step = wall / steps if steps and wall > 0 else PPO_STEP_SECONDS
+        done = wall = 0.0
+        for job, files, _ in rows:
+            if job.algo.kind != "ppo":
+                trained = min(files.trained, self.costs[job.key].training)
+                done += self.step_seconds[job.task] * (trained + sum(files.played))
+                wall += files.wall_s
+        return per_step * (done / wall if done > 0 and wall > 0 else 1.0)
 
     def jobs_files(self) -> list[JobRow]:
         """Each job, its files, and the steps its unplayed episodes are expected to cost."""
