@@ -18,6 +18,7 @@ Both draw every random number from the `np.random.Generator` given to `ask`.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -209,7 +210,18 @@ class PyCMAState:
 
     box: Box
     es: Any
-    rng_slot: list
+    randn: _Randn
+
+
+class _Randn:
+    """pycma's `randn` option: standard normal draws from the generator `ask` was given.
+    An object rather than a closure, so that a deep copy of an ES draws through its own."""
+
+    def __init__(self) -> None:
+        self.rng: np.random.Generator | None = None
+
+    def __call__(self, *shape: int) -> np.ndarray:
+        return self.rng.standard_normal(shape)
 
 
 class PyCMA:
@@ -227,16 +239,25 @@ class PyCMA:
 
     def __init__(self, config: CMAESConfig | None = None) -> None:
         self.config = config or CMAESConfig()
+        self._fresh: dict[tuple[int, int], Any] = {}
 
     def init(self, problem: Problem, carry: Carry | None = None) -> PyCMAState:
+        # pycma's constructor parses its options' docstrings (milliseconds per cycle); a
+        # deep copy of a fresh ES made once per problem size is the same fresh ES
+        key = (problem.dim, problem.population_size)
+        if key not in self._fresh:
+            self._fresh[key] = self._construct(problem)
+        es = copy.deepcopy(self._fresh[key])
+        return PyCMAState(Box(problem), es, es.opts["randn"])
+
+    def _construct(self, problem: Problem) -> Any:
         import cma
 
-        rng_slot: list = [None]
         options = {
             "popsize": problem.population_size,
             "CMA_mu": problem.population_size // 2,
             "seed": np.nan,
-            "randn": lambda *shape: rng_slot[0].standard_normal(shape),
+            "randn": _Randn(),
             # plain CSA step-size control and no mirrored samples, as in the paper's CMA-ES
             # (pycma picks TPA and mirrors for large D; mirrors do not survive clipping)
             "CMA_mirrors": 0,
@@ -245,13 +266,12 @@ class PyCMA:
             "verb_log": 0,
             "verb_disp": 0,
         }
-        es = cma.CMAEvolutionStrategy(np.zeros(problem.dim), 2 * self.config.sigma_scale, options)
-        return PyCMAState(Box(problem), es, rng_slot)
+        return cma.CMAEvolutionStrategy(np.zeros(problem.dim), 2 * self.config.sigma_scale, options)
 
     def ask(
         self, state: PyCMAState, rng: np.random.Generator, injected: np.ndarray | None = None
     ) -> tuple[np.ndarray, PyCMAState]:
-        state.rng_slot[0] = rng
+        state.randn.rng = rng
         if injected is not None:
             injected = np.atleast_2d(np.asarray(injected, dtype=np.float64))
             state.es.inject(list(state.box.to_unit(injected)), force=True)
@@ -270,7 +290,7 @@ class PyCMA:
                 raise ValueError(
                     f"pycma is told whole populations: {len(solutions)} != {state.es.popsize}"
                 )
-            state.rng_slot[0] = None
+            state.randn.rng = None
             state.es.inject(list(state.box.to_unit(solutions)), force=True)
             # told as asked (they differ from ours by round-off), so that pycma recognises
             # them as injected and bounds their steps as it does for external solutions
