@@ -740,9 +740,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         args.generations = 5 if args.checkpoint else 20
     skip = ("horizon", "generations", "population_size")
     options = {k: v for k, v in _planner_fields(args).items() if k not in skip}
+    # makes the env: an unknown id or keyword fails here too, before the bar is drawn
     _check_fits(args.env_id, _planner_config(args), args.env_kwargs)
-    # and for an unknown id or keyword, before the bar is drawn
-    make_env(args.env_id, **args.env_kwargs).close()
     bar = _progress(args.states, f"bench {args.env_id}", args.json)
     result = run_bench(
         args.env_id,
