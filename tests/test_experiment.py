@@ -49,11 +49,15 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     assert "285 +- 14" in table  # the paper's RHEA H=20 number, in Table I
     assert "p-RHEA trained for Hopper-v5 (prhea-h20) 0.03M simulator steps" in table
     assert "Job time, summed over the 4 finished jobs" in table
+    job_time = table.split("## Job time")[1].splitlines()
+    row = next(line for line in job_time if line.startswith("| Hopper-v5 |"))
+    assert row.count(", 2 jobs") == 2 and "training), 2 jobs" in row  # p-RHEA trained
+    assert "### Hopper-v5" in table  # the budget table: steps per executed action
     elsewhere = tmp_path / "docs" / "results"
     moved = run_cli("report", str(out), "--out", str(elsewhere), "--no-videos")
     assert moved.returncode == 0, moved.stderr
     assert (elsewhere / "tables.md").read_text() == table
-    for figure in ("scores.png", "curves.png", "reward_trace.png"):
+    for figure in ("scores.png", "budget.png", "curves.png", "reward_trace.png"):
         assert (elsewhere / figure).stat().st_size > 0
     assert (out / "curves.png").stat().st_size > 0
     assert (out / "reward_trace.png").stat().st_size > 0  # the grid has no Swimmer: Hopper

@@ -352,6 +352,44 @@ def job_time(experiment: Path, results: list[dict]) -> tuple[float, float]:
     return training, playing
 
 
+def job_time_table(
+    experiment: Path, results: list[dict], order: tuple[list[str], list[str]] | None = None
+) -> str:
+    """Markdown: the job time (training plus evaluation episodes, summed over seeds) of each
+    task and algorithm of the finished jobs, with each algorithm's total."""
+    tasks = list(dict.fromkeys(r["task"] for r in results))
+    algos = list(dict.fromkeys(r["algo"] for r in results))
+    if order is not None:
+        tasks.sort(key=lambda t: order[0].index(t) if t in order[0] else len(order[0]))
+        algos.sort(key=lambda a: order[1].index(a) if a in order[1] else len(order[1]))
+
+    def cell(runs: list[dict]) -> str:
+        if not runs:
+            return "-"
+        training, playing = job_time(experiment, runs)
+        text = duration_text(training + playing)
+        if training:
+            text += f" ({duration_text(training)} training)"
+        return f"{text}, {_count(len(runs), 'job')}"
+
+    lines = [
+        "## Job time",
+        "",
+        "Per task and algorithm, the finished jobs' training and evaluation episodes, summed "
+        "over seeds, as they ran (a grid runs several jobs at once).",
+        "",
+        "| task | " + " | ".join(algos) + " |",
+        "|---|" + "---|" * len(algos),
+    ]
+    for task in tasks:
+        lines.append(
+            f"| {task} | " + " | ".join(cell(_runs(results, task, a)) for a in algos) + " |"
+        )
+    totals = [cell([r for r in results if r["algo"] == a]) for a in algos]
+    lines.append("| **all tasks** | " + " | ".join(totals) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def training_budgets(experiment: Path, results: list[dict]) -> dict[tuple[str, str], list[int]]:
     """The training budgets (simulator steps) of the finished jobs' runs, per (task, algo)."""
     budgets: dict[tuple[str, str], set[int]] = {}
@@ -580,6 +618,7 @@ def write_report(
     text = "# Results\n\n" + tables(results, budgets, unfinished, order)
     text += "\n" + budget_tables(results, unfinished, order)
     text += "\n![Return against simulator steps per executed action](budget.png)\n"
+    text += "\n" + job_time_table(experiment, results, order)
     text += "\n" + cost
     atomic_write_bytes(written[0], text.encode())
     scores(results, out / "scores.png")
