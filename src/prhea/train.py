@@ -7,9 +7,10 @@ NT minibatch updates once the buffer holds V_start samples. Episodes end at a te
 or after 1000 steps. The budget counts simulator steps spent planning.
 
 A run directory holds `config.json`, `progress.csv` (one row per finished episode),
-TensorBoard event files, `checkpoint.npz` (`prhea.checkpoint`) and `curve.png`. Checkpoints
-are written atomically every `checkpoint_every_cycles` cycles or `checkpoint_every_minutes`,
-and on SIGINT/SIGTERM; `resume` continues exactly where the checkpoint stopped.
+TensorBoard event files (`prhea.events`), `checkpoint.npz` (`prhea.checkpoint`) and
+`curve.png`. Checkpoints are written atomically every `checkpoint_every_cycles` cycles or
+`checkpoint_every_minutes`, and on SIGINT/SIGTERM; `resume` continues exactly where the
+checkpoint stopped.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from gymnasium.wrappers import TimeLimit
 from prhea import checkpoint
 from prhea.buffer import ReplayBuffer
 from prhea.config import MemoryBoundError, PlannerConfig, default_budget
+from prhea.events import ScalarWriter
 from prhea.files import atomic_write_bytes, save_png
 from prhea.learner import make_learner
 from prhea.locks import DirectoryLock
@@ -436,10 +438,8 @@ class Trainer:
 
     def _tensorboard(self, row: dict[str, Any]) -> None:
         if self._writer is None:
-            from tensorboardX import SummaryWriter
-
             # purge_step drops events past the checkpoint after a resume
-            self._writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=row["sim_steps"])
+            self._writer = ScalarWriter(self.run_dir / "tb", purge_step=row["sim_steps"])
         for key in ("score", "length", "policy_loss", "value_loss", "sim_steps_per_s"):
             if np.isfinite(row[key]):
                 self._writer.add_scalar(f"train/{key}", row[key], row["sim_steps"])
