@@ -47,7 +47,10 @@ from prhea.prior import LearnedPrior
 from prhea.sim import make_env, make_forward_model
 from prhea.stopping import handling
 
-CURVE_EVERY_S = 30.0  # redraw curve.png at most this often (and when the run stops)
+# Draw curve.png when the run stops and, while it runs, every this many seconds: the first
+# draw imports matplotlib (about 1 s) and each draw takes 0.15-0.3 s, which at the former 30 s
+# (and a draw at the first episode) was 2% of a 2M-step InvertedPendulum run's wall time.
+CURVE_EVERY_S = 120.0
 
 PROGRESS_COLUMNS = (
     "sim_steps",
@@ -217,7 +220,7 @@ class Trainer:
             raise
         self._writer = None
         self._lock: DirectoryLock | None = None  # held by create() and resume() until close()
-        self._curve_drawn = -math.inf
+        self._curve_drawn = -math.inf  # run() starts the clock
         self.last_score: float | None = None
 
     @property
@@ -332,6 +335,7 @@ class Trainer:
         Returns the counters; a SIGINT/SIGTERM checkpoints and returns early."""
         c, cfg = self.counters, self.config
         started, last_checkpoint = time.perf_counter(), time.perf_counter()
+        self._curve_drawn = started
         wall_at_start, cycles_at_start = c.wall_s, c.cycles
         try:
             with _stop_on_signals() as stop_requested:
