@@ -53,6 +53,23 @@ def test_native_result_does_not_depend_on_threads():
         np.testing.assert_array_equal(two.params[name], value)
 
 
+@needs_kernel
+@pytest.mark.parametrize("pool_threads", [1, 2, 4])
+def test_native_on_a_borrowed_pool_learns_the_same(pool_threads):
+    """Training lends the learner the forward model's pool; the pool stays its owner's."""
+    params, batches = problem(11, 3, 32)
+    own = NativeLearner(params, LearnConfig(), KERNEL, threads=2)
+    pool = KERNEL.pool_create(pool_threads)
+    borrowing = NativeLearner(params, LearnConfig(), KERNEL, pool=pool)
+    for _ in range(3):
+        assert own.update(*batches) == borrowing.update(*batches)
+    for name, value in own.params.items():
+        np.testing.assert_array_equal(borrowing.params[name], value)
+    borrowing.close()
+    KERNEL.pool_destroy(pool)  # not destroyed by the learner: this would crash if it were
+    own.close()
+
+
 @pytest.mark.parametrize("backend", ["jax", pytest.param("native", marks=needs_kernel)])
 def test_state_round_trip_continues_exactly(backend):
     """What a checkpoint keeps (parameters, mean squares) is the whole learner state."""

@@ -127,11 +127,18 @@ class NativeLearner(Learner):
     """The C learning step (`prhea/_learn.c`) on a pool of up to two threads.
 
     Each network's parameters and mean squares live in one flat float32 array that the kernel
-    updates in place; `params` are views of them.
+    updates in place; `params` are views of them. With `pool` (a pool of the same library,
+    e.g. the forward model's, `NativeModel.pool`), the updates run on up to two of its
+    threads, and the pool stays its owner's; without, the learner makes its own of `threads`.
     """
 
     def __init__(
-        self, params: Params, config: LearnConfig, library: kernel.Library, threads: int = 2
+        self,
+        params: Params,
+        config: LearnConfig,
+        library: kernel.Library,
+        threads: int = 2,
+        pool: int | None = None,
     ) -> None:
         super().__init__(params, config)
         library.check_struct("prhea_learn_job_size", LearnJob)
@@ -157,11 +164,14 @@ class NativeLearner(Learner):
         self._scratch: dict[str, np.ndarray] = {}
         self._losses = np.zeros((0, 2), dtype=np.float32)
         self.load(params, [np.ones(shapes[n], np.float32) for n in self.names])  # optax init
-        pool = library.pool_create(max(1, min(2, threads)))
-        if not pool:
-            raise RuntimeError("the native kernel could not allocate its thread pool")
+        if pool is None:
+            pool = library.pool_create(max(1, min(2, threads)))
+            if not pool:
+                raise RuntimeError("the native kernel could not allocate its thread pool")
+            self._finalizer = weakref.finalize(self, library.pool_destroy, pool)
+        else:  # borrowed: its owner destroys it
+            self._finalizer = weakref.finalize(self, lambda: None)
         self._pool = pool
-        self._finalizer = weakref.finalize(self, library.pool_destroy, pool)
         c = config
         self._job = LearnJob(
             obs_dim=self.obs_dim,
@@ -243,13 +253,18 @@ def native_available() -> bool:
 
 
 def make_learner(
-    params: Params, config: LearnConfig, backend: str = "auto", threads: int = 2
+    params: Params,
+    config: LearnConfig,
+    backend: str = "auto",
+    threads: int = 2,
+    pool: int | None = None,
 ) -> Learner:
-    """The native learner where the kernel is built (or `backend="native"`), else JAX."""
+    """The native learner where the kernel is built (or `backend="native"`), else JAX.
+    A native learner runs on `pool` where one is given (see `NativeLearner`)."""
     if backend not in LEARNERS:
         raise ValueError(f"unknown learner {backend!r}; choose from {', '.join(LEARNERS)}")
     if backend in ("auto", "native") and native_available():
-        return NativeLearner(params, config, kernel.load(), threads)
+        return NativeLearner(params, config, kernel.load(), threads, pool)
     if backend == "native":
         why = (
             f"is disabled by {kernel.DISABLE_VARIABLE}"

@@ -188,7 +188,11 @@ class Trainer:
         params = init_params(jax.random.key(config.seed), self.obs_dim, self.action_dim)
         try:
             self.learner = make_learner(
-                params, config.learn_config(), learner, threads=min(2, self.model.threads)
+                params,
+                config.learn_config(),
+                learner,
+                threads=min(2, self.model.threads),
+                pool=getattr(self.model, "pool", None),  # the native kernel's, where it runs
             )
         except BaseException:
             self.model.close()

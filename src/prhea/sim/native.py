@@ -194,6 +194,14 @@ class NativeModel(ForwardModel):
         # The pool's threads end with this model, closed or not.
         self._finalizer = weakref.finalize(self, kernel.pool_destroy, pool)
 
+    @property
+    def pool(self) -> int | None:
+        """The kernel's thread pool (None once closed), which the native learner may share
+        (`prhea.learner.NativeLearner`): training alternates planning and learning, and one
+        pool's threads leave the cores to each other where two pools' idle workers would
+        spin beside the busy ones."""
+        return self._pool
+
     def _range_columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The task's healthy ranges as (column, low, high, closed) of record columns."""
         columns: list[tuple[int, float, float, int]] = []
