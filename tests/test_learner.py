@@ -1,5 +1,10 @@
 """The native learning step computes what `nets.train_steps` (JAX) computes."""
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import jax
 import numpy as np
 import pytest
@@ -68,6 +73,42 @@ def test_native_on_a_borrowed_pool_learns_the_same(pool_threads):
     borrowing.close()
     KERNEL.pool_destroy(pool)  # not destroyed by the learner: this would crash if it were
     own.close()
+
+
+WIDE_TILES_PROBE = """
+import hashlib, numpy as np
+from prhea import kernel
+from prhea.learner import NativeLearner
+from prhea.nets import LearnConfig
+from tests.test_learner import problem
+digest = hashlib.sha256()
+for obs_dim, action_dim, batch in [(11, 3, 32), (1, 1, 5), (17, 6, 33), (348, 17, 31)]:
+    params, batches = problem(obs_dim, action_dim, batch, updates=20)
+    learner = NativeLearner(params, LearnConfig(), kernel.load(), threads=2)
+    for _ in range(3):
+        digest.update(np.array(learner.update(*batches)).tobytes())
+    for name in sorted(learner.params):
+        digest.update(learner.params[name].tobytes())
+    learner.close()
+print(digest.hexdigest())
+"""
+
+
+@needs_kernel
+def test_avx512_tiles_give_the_same_bits_as_the_avx2_ones():
+    """The learner's matrix products take AVX-512 tiles where the CPU has them; each element
+    goes through the same operations as in the 8-float tiles (PRHEA_NO_AVX512 keeps those)."""
+    root = Path(__file__).resolve().parents[1]
+    digests = []
+    for off in ("", "1"):
+        path = os.pathsep.join(filter(None, [str(root), os.environ.get("PYTHONPATH")]))
+        env = {**os.environ, "PRHEA_NO_AVX512": off, "PYTHONPATH": path}
+        run = subprocess.run(
+            [sys.executable, "-c", WIDE_TILES_PROBE], env=env, capture_output=True, text=True
+        )
+        assert run.returncode == 0, run.stderr
+        digests.append(run.stdout.strip())
+    assert digests[0] == digests[1]
 
 
 @pytest.mark.parametrize("backend", ["jax", pytest.param("native", marks=needs_kernel)])

@@ -16,6 +16,7 @@
 #include <math.h>
 #include <sched.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 #include "_native.h"
@@ -60,12 +61,104 @@ static inline v8 load8(const float *p) {
 
 static inline void store8(float *p, v8 v) { memcpy(p, &v, sizeof v); }
 
+#ifdef PRHEA_WIDE_TILES
+#include <immintrin.h>
+
+/* gemm's tiles with AVX-512, where the CPU has it (measured on this project's Xeon: the 50
+ * updates of a cycle take about half the time). Each element of the result goes through the
+ * same operations in the same order as in gemm's 8-float tiles (the bias or 0, then one fused
+ * multiply-add per inner index s), so the result is the same to the bit; only more of them
+ * run at once: 16 floats per vector, 4 x 32 tiles, then 2 x 32 for the last rows. */
+typedef float v16 __attribute__((vector_size(64)));
+#define WIDE __attribute__((target("arch=x86-64-v4")))
+
+static int wide_tiles;
+
+/* PRHEA_NO_AVX512 (set, and not "" or "0") keeps the 8-float tiles, for the test that
+ * compares the two (tests/test_learner.py) */
+__attribute__((constructor)) static void detect_wide_tiles(void) {
+  const char *off = getenv("PRHEA_NO_AVX512");
+  if (off && *off && strcmp(off, "0") != 0) return;
+  __builtin_cpu_init();
+  wide_tiles = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
+               __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512dq");
+}
+
+WIDE static inline __attribute__((always_inline)) void wide_tile(
+    const float *a, int32_t row_stride, int32_t inner_stride, const float *b, const float *bias,
+    float *c, int32_t r0, int32_t c0, int32_t inner, int32_t n, const int tile_rows) {
+  v16 acc[4][2];
+  for (int r = 0; r < tile_rows; r++)
+    for (int v = 0; v < 2; v++) {
+      if (bias)
+        memcpy(&acc[r][v], bias + c0 + 16 * v, sizeof(v16));
+      else
+        acc[r][v] = (v16){0};
+    }
+  for (int32_t s = 0; s < inner; s++) {
+    const float *bs = b + (size_t)s * n + c0;
+    v16 bv[2];
+    memcpy(&bv[0], bs, sizeof(v16));
+    memcpy(&bv[1], bs + 16, sizeof(v16));
+    for (int r = 0; r < tile_rows; r++) {
+      float x = a[(size_t)(r0 + r) * row_stride + (size_t)s * inner_stride];
+      for (int v = 0; v < 2; v++) acc[r][v] += x * bv[v];
+    }
+  }
+  for (int r = 0; r < tile_rows; r++)
+    for (int v = 0; v < 2; v++) memcpy(c + (size_t)(r0 + r) * n + c0 + 16 * v, &acc[r][v], 64);
+}
+
+/* out's 8 x 8 block = the transpose of in's, with AVX shuffles (rows `in_stride` and
+ * `out_stride` floats apart) */
+WIDE static void transpose_block(const float *in, int32_t in_stride, float *out,
+                                 int32_t out_stride) {
+  __m256 r[8], t[8];
+  for (int i = 0; i < 8; i++) r[i] = _mm256_loadu_ps(in + (size_t)i * in_stride);
+  for (int i = 0; i < 8; i += 2) {
+    t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
+    t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
+  }
+  for (int i = 0; i < 8; i += 4) {
+    r[i] = _mm256_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(1, 0, 1, 0));
+    r[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(3, 2, 3, 2));
+    r[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(1, 0, 1, 0));
+    r[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(3, 2, 3, 2));
+  }
+  for (int i = 0; i < 4; i++) {
+    _mm256_storeu_ps(out + (size_t)i * out_stride, _mm256_permute2f128_ps(r[i], r[i + 4], 0x20));
+    _mm256_storeu_ps(out + (size_t)(i + 4) * out_stride,
+                     _mm256_permute2f128_ps(r[i], r[i + 4], 0x31));
+  }
+}
+
+/* The tiles of gemm (the largest multiples of 32 columns and 2 rows) */
+WIDE static void wide_tiles_of(const float *a, int32_t row_stride, int32_t inner_stride,
+                               const float *b, const float *bias, float *c, int32_t rows,
+                               int32_t inner, int32_t n) {
+  for (int32_t c0 = 0; c0 + TILE_COLS <= n; c0 += TILE_COLS) {
+    int32_t r0 = 0;
+    for (; r0 + 4 <= rows; r0 += 4)
+      wide_tile(a, row_stride, inner_stride, b, bias, c, r0, c0, inner, n, 4);
+    for (; r0 + TILE_ROWS <= rows; r0 += TILE_ROWS)
+      wide_tile(a, row_stride, inner_stride, b, bias, c, r0, c0, inner, n, TILE_ROWS);
+  }
+}
+#endif
+
 /* c (rows, n) = a (rows, inner) b (inner, n) [+ bias (n) on every row], where a's element
  * (r, s) is a[r * row_stride + s * inner_stride] and b is row-major. */
 KERNEL static void gemm(const float *a, int32_t row_stride, int32_t inner_stride, const float *b,
                         const float *bias, float *c, int32_t rows, int32_t inner, int32_t n) {
   /* column tiles outside: one tile's columns of b (inner x 32 floats) stay in L1 */
   int32_t c0 = 0, r0 = 0;
+#ifdef PRHEA_WIDE_TILES
+  if (wide_tiles) {
+    wide_tiles_of(a, row_stride, inner_stride, b, bias, c, rows, inner, n);
+    c0 = n / TILE_COLS * TILE_COLS;
+    r0 = rows / TILE_ROWS * TILE_ROWS;
+  } else
+#endif
   for (; c0 + TILE_COLS <= n; c0 += TILE_COLS) {
     for (r0 = 0; r0 + TILE_ROWS <= rows; r0 += TILE_ROWS) {
       v8 acc[TILE_ROWS][TILE_VECTORS];
@@ -114,13 +207,30 @@ static void dense_grad(const float *x, const float *dy, float *dw, float *db, in
     for (int32_t n = 0; n < n_dim; n++) db[n] += dy[(size_t)i * n_dim + n];
 }
 
-/* wt (N, K) = w^T for w (K, N), in 8 x 8 blocks */
-static void transpose(const float *restrict w, float *restrict wt, int32_t k_dim, int32_t n_dim) {
+/* wt (N, K) = w^T for w (K, N), in 8 x 8 blocks; whole blocks have fixed bounds, which the
+ * compiler turns into vector shuffles (the transposes were a seventh of the learner's time) */
+KERNEL static void transpose(const float *restrict w, float *restrict wt, int32_t k_dim,
+                             int32_t n_dim) {
   for (int32_t k0 = 0; k0 < k_dim; k0 += 8)
-    for (int32_t n0 = 0; n0 < n_dim; n0 += 8)
+    for (int32_t n0 = 0; n0 < n_dim; n0 += 8) {
+      if (k0 + 8 <= k_dim && n0 + 8 <= n_dim) {
+#ifdef PRHEA_WIDE_TILES
+        if (wide_tiles) {
+          transpose_block(w + (size_t)k0 * n_dim + n0, n_dim, wt + (size_t)n0 * k_dim + k0, k_dim);
+          continue;
+        }
+#endif
+        float block[8][8];
+        for (int k = 0; k < 8; k++)
+          for (int n = 0; n < 8; n++) block[n][k] = w[(size_t)(k0 + k) * n_dim + n0 + n];
+        for (int n = 0; n < 8; n++)
+          memcpy(wt + (size_t)(n0 + n) * k_dim + k0, block[n], sizeof block[n]);
+        continue;
+      }
       for (int32_t k = k0; k < k0 + 8 && k < k_dim; k++)
         for (int32_t n = n0; n < n0 + 8 && n < n_dim; n++)
           wt[(size_t)n * k_dim + k] = w[(size_t)k * n_dim + n];
+    }
 }
 
 /* dx (B, K) = dy (B, N) w^T for w (K, N), through wt = w^T (scratch of N x K floats) */

@@ -17,6 +17,8 @@ int32_t prhea_abi_version(void);
  * at load time (x86-64 Linux with glibc, whose ifuncs do the picking). */
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__GLIBC__)
 #define KERNEL __attribute__((target_clones("arch=x86-64-v3", "default")))
+/* and the learner's matrix products get AVX-512 tiles where the CPU has them (_learn.c) */
+#define PRHEA_WIDE_TILES 1
 #else
 #define KERNEL
 #endif
