@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import gc
 import io
 import json
 import math
@@ -341,6 +342,11 @@ class Trainer:
         started, last_checkpoint = time.perf_counter(), time.perf_counter()
         self._curve_drawn = started
         wall_at_start, cycles_at_start = c.wall_s, c.cycles
+        # The objects made so far (JAX's, Gymnasium's, MuJoCo's: about 150,000) stay out of
+        # the garbage collector's full passes while the loop runs: one took 0.11 s, 2.6% of a
+        # 4.3-s stretch of InvertedPendulum training; the loop's own objects are still
+        # collected as before.
+        gc.freeze()
         try:
             with _stop_on_signals() as stop_requested:
                 while c.sim_steps < cfg.total_budget:
@@ -365,6 +371,7 @@ class Trainer:
                 self.draw_curve()
         finally:  # an error in a cycle must not keep the lock, threads or env
             self.close()
+            gc.unfreeze()
         return c
 
     def _cycle(self) -> None:
