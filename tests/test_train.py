@@ -37,7 +37,8 @@ def progress_rows(run_dir):
 
 
 OPTIMIZER_SETTINGS = [{"optimizer": name} for name in OPTIMIZERS] + [
-    {"optimizer": "icem", "knots": 4, "interpolation": "cubic"}
+    {"optimizer": "icem", "knots": 4, "interpolation": "cubic"},
+    {"optimizer": "cmaes", "value_target_tau": 0.1},  # the lagged value is checkpointed
 ]
 
 
@@ -59,6 +60,37 @@ def test_resume_equals_uninterrupted(tmp_path, settings):
     assert progress_rows(tmp_path / "stopped") == progress_rows(tmp_path / "straight")
     assert (tmp_path / "straight" / "curve.png").stat().st_size > 0
     assert list((tmp_path / "straight" / "tb").glob("events.out.tfevents.*"))
+
+
+def test_a_lagged_value_target_bootstraps_the_targets_from_its_own_network(tmp_path):
+    from prhea.nets import NumpyNets
+
+    config = TrainConfig(**{**TINY, "env_id": "Hopper-v5"}, value_target_tau=0.25)
+    trainer = Trainer.create(config, tmp_path / "run", threads=1)
+    try:
+        plan = None
+        for _ in range(60):  # past replay start (V(s_L) in the fitness), to a plan that
+            trainer._cycle()  # does not end in a fall, so that both targets bootstrap
+            if trainer.prior.value_active():
+                plan = trainer.planner.plan(trainer.model.capture(trainer.env.unwrapped.data))
+                if not plan.terminated:
+                    break
+        assert plan is not None and not plan.terminated and trainer.counters.updates > 0
+        targets = trainer._value_targets(plan)
+        # the same rewards, another bootstrap: R_t - R'_t = gamma^(L-t) (V(s_L) - V'(s_L))
+        learned = NumpyNets(trainer.params).value(plan.final_obs[None])[0]
+        lagged = NumpyNets({**trainer.params, **trainer.target_value}).value(plan.final_obs[None])
+        assert learned != lagged[0]
+        powers = config.gamma ** (plan.length - np.arange(plan.length))
+        np.testing.assert_allclose(plan.returns - targets, powers * (learned - lagged[0]))
+        # after a learning cycle the lagged copy moves a quarter of the way to the learned one
+        before = {k: v.copy() for k, v in trainer.target_value.items()}
+        trainer._learn()
+        for name, old in before.items():
+            new = np.asarray(trainer.params[name], dtype=np.float64)
+            np.testing.assert_allclose(trainer.target_value[name], old + 0.25 * (new - old))
+    finally:
+        trainer.close()
 
 
 def test_checkpoint_round_trips_bit_for_bit(tmp_path):
@@ -153,6 +185,8 @@ def test_sigterm_checkpoints_and_exits_0(tmp_path):
         (["train", "Nope-v5"], "unknown environment"),
         (["train"], "ENV_ID"),
         (["train", "Hopper-v5", "--budget", "0"], "--budget"),
+        (["train", "Hopper-v5", "--value-target-tau", "0"], "--value-target-tau"),
+        (["train", "Hopper-v5", "--value-target-tau", "1.5"], "--value-target-tau"),
         (["train", "--resume", "/nonexistent/run"], "config.json"),
         (["train", "Hopper-v5", "--out", "/proc/no/such/run", "--budget", "100"], "/proc/no"),
         (["play", "Hopper-v5", "--algo", "prhea"], "--checkpoint"),

@@ -394,6 +394,17 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument(
         "--max-episode-steps", type=_at_least(1), default=1000, help="episode length limit"
     )
+    group.add_argument(
+        "--value-target-tau",
+        type=_probability,
+        default=None,
+        metavar="TAU",
+        help="not in the paper: bootstrap the value targets from a lagged copy of the value "
+        "network, moved this fraction toward the learned one after each learning cycle, "
+        "while planning scores with the learned one; against the planner's pull toward "
+        "states the value overrates, which can make the value diverge (Walker2d, Swimmer: "
+        "docs/benchmarks.md). Default: none, the paper's targets",
+    )
 
     experiment = sub.add_parser(
         "experiment",
@@ -644,6 +655,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             rms_eps=args.rms_eps,
             max_grad_norm=args.max_grad_norm,
             max_episode_steps=args.max_episode_steps,
+            value_target_tau=args.value_target_tau,
             checkpoint_every_cycles=args.checkpoint_every,
             checkpoint_every_minutes=args.checkpoint_minutes,
         )

@@ -46,7 +46,8 @@ class PlanResult:
     """The best individual of a cycle and what it cost.
 
     `rewards` are the env's rewards of the best sequence (0 after `length`), `returns[t]` its
-    discounted, reward-scaled returns R_t for t < L (the value targets, Algorithm 1 line 18).
+    discounted, reward-scaled returns R_t for t < L (the value targets, Algorithm 1 line 18),
+    and `final_obs` the observation of its last state s_L.
     """
 
     actions: np.ndarray
@@ -58,6 +59,7 @@ class PlanResult:
     sim_steps: int
     sim_seconds: float
     wall_seconds: float
+    final_obs: np.ndarray | None = None
 
 
 class Planner:
@@ -187,13 +189,14 @@ class Planner:
         return PlanResult(
             actions=rollout.actions[i].copy(),
             rewards=rollout.rewards[i].copy(),
-            returns=self._returns(rollout.rewards[i, :length], final_value[i]),
+            returns=self.returns(rollout.rewards[i, :length], final_value[i]),
             length=length,
             terminated=bool(rollout.terminated[i]),
             fitness=fitness_best,
             sim_steps=sim_steps,
             sim_seconds=sim_seconds,
             wall_seconds=time.perf_counter() - started,
+            final_obs=rollout.final_obs[i].copy(),
         )
 
     def _policy_generation(self, state: SimState) -> tuple[np.ndarray, Rollout, int]:
@@ -240,7 +243,7 @@ class Planner:
             returns = returns + self.discount[rollout.lengths] * final_value
         return np.where(rollout.diverged, -np.inf, returns), final_value
 
-    def _returns(self, rewards: np.ndarray, final_value: float) -> np.ndarray:
+    def returns(self, rewards: np.ndarray, final_value: float) -> np.ndarray:
         """R_t = c r_t + gamma R_{t+1}, R_L = the bootstrap value, for t < L."""
         out = np.empty(len(rewards))
         running = final_value

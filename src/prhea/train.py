@@ -41,8 +41,9 @@ from prhea.events import ScalarWriter
 from prhea.files import atomic_write_bytes, save_png
 from prhea.learner import make_learner
 from prhea.locks import DirectoryLock
-from prhea.nets import LearnConfig, init_params
-from prhea.planner import Planner, available_memory
+from prhea.mlp import mlp_forward
+from prhea.nets import LEAK, LearnConfig, init_params
+from prhea.planner import Planner, PlanResult, available_memory
 from prhea.play import check_reward
 from prhea.prior import LearnedPrior
 from prhea.sim import make_env, make_forward_model
@@ -110,6 +111,12 @@ class TrainConfig:
     checkpoint_every_minutes: float = 5.0
     env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Keyword arguments of `gymnasium.make(env_id, ...)` (`--env-kwargs`)."""
+    value_target_tau: float | None = None
+    """Not in the paper. None: the value targets bootstrap from the V(s_L) that planning
+    maximised (Algorithm 1, line 18). A rate in (0, 1]: they bootstrap from a lagged copy of
+    the value network instead, moved toward the learned one by this fraction after each
+    learning cycle, while planning scores with the learned one (a second estimator, as in
+    double Q-learning, against the planner's bias toward states V overrates)."""
 
     def __post_init__(self) -> None:
         if self.budget < 0:
@@ -119,6 +126,8 @@ class TrainConfig:
                 raise ValueError(f"{name.replace('_', '-')} must be >= 1")
         if not 0 <= self.replay_start <= self.buffer_size:
             raise ValueError("replay-start must be between 0 and the buffer size")
+        if self.value_target_tau is not None and not 0 < self.value_target_tau <= 1:
+            raise ValueError(f"value-target-tau must be in (0, 1], got {self.value_target_tau}")
         self.planner_config()  # validates the planner settings
 
     @property
@@ -227,6 +236,10 @@ class Trainer:
         self._lock: DirectoryLock | None = None  # held by create() and resume() until close()
         self._curve_drawn = -math.inf  # run() starts the clock
         self.last_score: float | None = None
+        # the lagged value network of `value_target_tau` (float64, like the planner's nets)
+        self.target_value: dict[str, np.ndarray] | None = None
+        if config.value_target_tau is not None:
+            self.target_value = _value_params(self.learner.params)
 
     @property
     def params(self) -> dict[str, np.ndarray]:
@@ -379,6 +392,7 @@ class Trainer:
         c, cfg = self.counters, self.config
         data = self.env.unwrapped.data
         plan = self.planner.plan(self.model.capture(data))
+        returns = self._value_targets(plan)
         c.sim_steps += plan.sim_steps
         c.cycles += 1
         steps = max(1, plan.length // 2)
@@ -396,13 +410,24 @@ class Trainer:
             if terminated or c.episode_length >= cfg.max_episode_steps:
                 episode_over = True
                 break
-        self.buffer.add(np.array(observations), plan.actions[:executed], plan.returns[:executed])
+        self.buffer.add(np.array(observations), plan.actions[:executed], returns[:executed])
         if episode_over:
             self._end_episode()
         else:
             self.planner.advance(executed)
         if len(self.buffer) >= cfg.replay_start:
             self._learn()
+
+    def _value_targets(self, plan: PlanResult) -> np.ndarray:
+        """The value targets R_t of the executed plan: the planner's, or with
+        `value_target_tau` bootstrapped from the lagged value network at s_L (no bootstrap
+        after a terminal state, nor before the value enters the fitness)."""
+        if self.target_value is None or plan.terminated or not self.prior.value_active():
+            return plan.returns
+        t = self.target_value
+        layers = tuple((t[f"value/w{i}"], t[f"value/b{i}"]) for i in (1, 2, 3))
+        final_value = float(mlp_forward(layers, plan.final_obs[None], LEAK)[0, 0])
+        return self.planner.returns(plan.rewards[: plan.length], final_value)
 
     def _learn(self) -> None:
         cfg, c = self.config, self.counters
@@ -412,6 +437,10 @@ class Trainer:
         )
         c.policy_loss, c.value_loss = self.learner.update(obs, actions, returns)
         self.prior.update(self.learner.params)
+        if self.target_value is not None:
+            tau, learned = cfg.value_target_tau, _value_params(self.learner.params)
+            for name, value in self.target_value.items():
+                value += tau * (learned[name] - value)
         c.updates += cfg.updates_per_cycle
         c.learn_s += time.perf_counter() - started
 
@@ -483,6 +512,8 @@ class Trainer:
         arrays.update({f"opt/{i:03d}": leaf for i, leaf in enumerate(leaves)})
         arrays.update(self.buffer.state())
         arrays.update({f"planner/{k}": v for k, v in self.planner.state_arrays().items()})
+        if self.target_value is not None:
+            arrays.update({f"target/{k}": v for k, v in self.target_value.items()})
         arrays.update({f"env/{k}": v for k, v in self.model.state_arrays(state).items()})
         header = {
             "kind": "training",
@@ -521,6 +552,11 @@ class Trainer:
             self.batch_rng.bit_generator.state = checkpoint.restore_rng(
                 rngs["batch"]
             ).bit_generator.state
+            if self.target_value is not None:
+                self.target_value = {
+                    name: np.array(arrays[f"target/{name}"], dtype=np.float64)
+                    for name in self.target_value
+                }
             planner = {k[8:]: v for k, v in arrays.items() if k.startswith("planner/")}
             self.planner.load_state_arrays(planner)
             state = self.model.state_from_arrays(
@@ -584,3 +620,12 @@ def draw_curve(progress_csv: Path, out: Path, env_id: str) -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     save_png(fig, out)
+
+
+def _value_params(params: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The value network's parameters, as float64 copies."""
+    return {
+        name: np.array(value, dtype=np.float64)
+        for name, value in params.items()
+        if name.startswith("value/")
+    }
