@@ -109,10 +109,14 @@ def test_ray_gives_the_same_results_as_the_local_pool(tmp_path):
         result = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out), *extra)
         assert result.returncode == 0, result.stderr
         assert run_cli("report", str(out)).returncode == 0
-        lines = (out / "tables.md").read_text().splitlines()
-        # all but the line of the jobs' wall time
-        tables[name] = [line for line in lines if not line.startswith("Job time")]
-        assert len(tables[name]) == len(lines) - 1
+        # all but the wall times: the job-time section and the budget tables' last column
+        text = (out / "tables.md").read_text().split("## Job time")[0]
+        head, budget = text.split("## Return against simulator budget")
+        assert "wall s per episode |" in budget
+        tables[name] = head.splitlines() + [
+            line.rsplit("|", 2)[0] if line.startswith("|") else line
+            for line in budget.splitlines()
+        ]
         # the Ray tasks' files came back into the experiment directory
         assert list(out.glob("Hopper-v5/prhea-h20/seed*/train/checkpoint.npz"))
     assert tables["ray"] == tables["local"]
