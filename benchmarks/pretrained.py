@@ -45,6 +45,7 @@ def main() -> None:
         "run": str(args.run),
         "seed": config["seed"],
         "budget": budget,
+        "value_target_tau": config.get("value_target_tau"),
         "training_sim_steps": steps,
         "training_wall_s": round(wall_s),
         "returns": [round(e["return"], 1) for e in played["episodes"]],
@@ -54,8 +55,10 @@ def main() -> None:
     }
     if args.ship:
         params = checkpoint.params_from(arrays, header["obs_dim"], header["action_dim"])
+        tau = config.get("value_target_tau")
+        options = f" --value-target-tau {tau}" if tau is not None else ""
         note = (
-            f"prhea train {env_id} --seed {config['seed']} ({budget / 1e6:g}M simulator "
+            f"prhea train {env_id} --seed {config['seed']}{options} ({budget / 1e6:g}M simulator "
             f"steps); real play {summary['mean']} +- {summary['std']} over seeds "
             f"{args.seed}-{args.seed + args.episodes - 1}"
         )
