@@ -114,8 +114,7 @@ def test_ray_gives_the_same_results_as_the_local_pool(tmp_path):
         head, budget = text.split("## Return against simulator budget")
         assert "wall s per episode |" in budget
         tables[name] = head.splitlines() + [
-            line.rsplit("|", 2)[0] if line.startswith("|") else line
-            for line in budget.splitlines()
+            line.rsplit("|", 2)[0] if line.startswith("|") else line for line in budget.splitlines()
         ]
         # the Ray tasks' files came back into the experiment directory
         assert list(out.glob("Hopper-v5/prhea-h20/seed*/train/checkpoint.npz"))
@@ -337,6 +336,29 @@ def test_budget_tables_rank_algorithms_with_their_steps_per_executed_action():
     swimmer = text.split("### Swimmer-v5")[1]
     assert "| 50.0 +- 0.0 (1 seed, 1 episode) | 0 | 1000 |" in swimmer  # PPO plans nothing
     assert "| cmaes | rhea H=20 NG=20 | not finished yet |" in swimmer
+
+
+def test_a_grid_without_the_papers_settings_reports_its_budget_tables_only(tmp_path):
+    from prhea.report import write_report
+
+    for algo, returns in (("mppi", [900.0, 700.0]), ("ps", [300.0])):
+        job = tmp_path / "Hopper-v5" / algo / "seed0"
+        job.mkdir(parents=True)
+        episodes = [
+            {"return": r, "length": 100, "sim_steps": 640_000, "wall_s": 9.0} for r in returns
+        ]
+        result = dict(
+            task="Hopper-v5", algo=algo, kind="rhea", seed=0, horizon=20, generations=20,
+            max_steps=300, planner={"optimizer": algo}, episodes=episodes,
+        )  # fmt: skip
+        (job / "results.json").write_text(json.dumps(result))
+    write_report(tmp_path, with_videos=False)
+    text = (tmp_path / "tables.md").read_text()
+    assert "Table I" not in text and "not in this grid" not in text
+    rows = [line for line in text.splitlines() if line.startswith(("| mppi", "| ps"))]
+    assert rows[0].startswith("| mppi | rhea H=20 NG=20 optimizer=mppi | 800.0 +- 100.0")
+    assert "| 6,400 | 100 | 9 |" in rows[0] and rows[1].startswith("| ps |")
+    assert (tmp_path / "budget.png").stat().st_size > 0
 
 
 def test_sigterm_stops_the_grid_and_its_running_training(tmp_path):

@@ -298,7 +298,8 @@ def budget_tables(
 
 def budget_figure(results: list[dict], out: Path) -> None:
     """Return against simulator steps per executed action: per task, one point per
-    algorithm (mean +- std over its evaluation episodes), x on a log scale."""
+    algorithm (mean +- std over its evaluation episodes), x on a log scale where the
+    budgets span a factor of 10 or more."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -309,17 +310,24 @@ def budget_figure(results: list[dict], out: Path) -> None:
     markers = "osD^vP*Xhp<>"
     fig, axes = _panels(plt, len(tasks), (5.5, 4))
     for ax, task in zip(axes, tasks, strict=True):
+        xs = []
         for i, algo in enumerate(algos):
             runs = _runs(results, task, algo)
             if not runs:
                 continue
             returns = _returns(runs)
             x = max(steps_per_action(runs), 1.0)  # a policy (0 steps) sits at the left edge
+            xs.append(x)
             ax.errorbar(
                 x, returns.mean(), yerr=returns.std(), fmt=markers[i // 10 % len(markers)],
                 color=f"C{i % 10}", capsize=3, ms=6, label=algo,
             )  # fmt: skip
-        ax.set_xscale("log")
+        if max(xs) >= 10 * min(xs):
+            ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.xaxis.set_major_formatter(matplotlib.ticker.StrMethodFormatter("{x:,.0f}"))
+        if len(set(xs)) == 1:  # one budget: one tick, not several labelled alike
+            ax.set_xticks(xs)
         ax.set_title(f"{task}: return against planning budget")
         ax.set_xlabel("simulator steps per executed action (1: a policy, no planning)")
         ax.set_ylabel("episode return (env reward)")
@@ -615,8 +623,10 @@ def write_report(
         )
     unfinished = unfinished_jobs(experiment)
     order = grid_order(experiment)
-    text = "# Results\n\n" + tables(results, budgets, unfinished, order)
-    text += "\n" + budget_tables(results, unfinished, order)
+    text = "# Results\n\n"
+    if any(paper_column(r) for r in results + unfinished):  # else all "not in this grid"
+        text += tables(results, budgets, unfinished, order) + "\n"
+    text += budget_tables(results, unfinished, order)
     text += "\n![Return against simulator steps per executed action](budget.png)\n"
     text += "\n" + job_time_table(experiment, results, order)
     text += "\n" + cost
