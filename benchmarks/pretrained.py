@@ -1,6 +1,7 @@
 """Ship a training run's networks as a pretrained prior, and measure it in real play.
 
     .venv/bin/python benchmarks/pretrained.py RUN_DIR [--episodes 5] [--seed 100] [--ship]
+        [--played EARLIER.json]
 
 Plays `--episodes` real episodes (seeds 100-104 by default, T = 1, H = 20, NG = 5) with the
 run's final networks and prints one JSON object (the run, its budget and training time, the
@@ -29,6 +30,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=100)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--ship", action="store_true", help="write src/prhea/pretrained/ENV.npz")
+    parser.add_argument(
+        "--played",
+        type=Path,
+        default=None,
+        help="this script's JSON output of an earlier "
+        "run on the same RUN_DIR: ship its measured play instead of playing again",
+    )
     args = parser.parse_args()
     header, arrays = checkpoint.load(args.run)
     env_id, config = header["env_id"], header["config"]
@@ -38,8 +46,16 @@ def main() -> None:
     command += ["--seed", str(args.seed), "--json", "--no-progress"]
     if args.threads:
         command += ["--threads", str(args.threads)]
-    played = json.loads(subprocess.run(command, capture_output=True, text=True, check=True).stdout)
     budget = int(config["budget"]) or checkpoint_budget(env_id)
+    if args.played is not None:
+        summary = json.loads(args.played.read_text())
+        if summary["run"] != str(args.run) or summary["training_sim_steps"] != steps:
+            raise SystemExit(f"{args.played} measured another run than {args.run}")
+        if args.ship:
+            ship(args, header, arrays, summary)
+        print(json.dumps(summary))
+        return
+    played = json.loads(subprocess.run(command, capture_output=True, text=True, check=True).stdout)
     summary = {
         "env": env_id,
         "run": str(args.run),
@@ -54,20 +70,27 @@ def main() -> None:
         "play_wall_s": round(sum(e["wall_s"] for e in played["episodes"])),
     }
     if args.ship:
-        params = checkpoint.params_from(arrays, header["obs_dim"], header["action_dim"])
-        tau = config.get("value_target_tau")
-        options = f" --value-target-tau {tau}" if tau is not None else ""
-        note = (
-            f"prhea train {env_id} --seed {config['seed']}{options} ({budget / 1e6:g}M simulator "
-            f"steps); real play {summary['mean']} +- {summary['std']} over seeds "
-            f"{args.seed}-{args.seed + args.episodes - 1}"
-        )
-        checkpoint.save_weights(
-            PRETRAINED / f"{env_id}.npz", env_id, header["obs_dim"], header["action_dim"],
-            params, note,
-        )  # fmt: skip
-        summary["shipped"] = str(PRETRAINED / f"{env_id}.npz")
+        ship(args, header, arrays, summary)
     print(json.dumps(summary))
+
+
+def ship(args: argparse.Namespace, header: dict, arrays: dict, summary: dict) -> None:
+    """Write the run's weights to src/prhea/pretrained/ENV.npz, with a note of how they were
+    made and what they played."""
+    env_id, config, budget = header["env_id"], header["config"], summary["budget"]
+    params = checkpoint.params_from(arrays, header["obs_dim"], header["action_dim"])
+    tau = config.get("value_target_tau")
+    options = f" --value-target-tau {tau}" if tau is not None else ""
+    note = (
+        f"prhea train {env_id} --seed {config['seed']}{options} ({budget / 1e6:g}M simulator "
+        f"steps); real play {summary['mean']} +- {summary['std']} over seeds "
+        f"{args.seed}-{args.seed + args.episodes - 1}"
+    )
+    checkpoint.save_weights(
+        PRETRAINED / f"{env_id}.npz", env_id, header["obs_dim"], header["action_dim"],
+        params, note,
+    )  # fmt: skip
+    summary["shipped"] = str(PRETRAINED / f"{env_id}.npz")
 
 
 def checkpoint_budget(env_id: str) -> int:
