@@ -338,7 +338,7 @@ def test_budget_tables_rank_algorithms_with_their_steps_per_executed_action():
     assert "| cmaes | rhea H=20 NG=20 | not finished yet |" in swimmer
 
 
-def test_a_grid_without_the_papers_settings_reports_its_budget_tables_only(tmp_path):
+def test_a_grid_of_other_planners_reports_its_budget_tables_only(tmp_path):
     from prhea.report import write_report
 
     for algo, returns in (("mppi", [900.0, 700.0]), ("ps", [300.0])):

@@ -461,8 +461,8 @@ def build_parser() -> argparse.ArgumentParser:
         "report",
         help="write tables, figures and videos for an experiment directory",
         description="Write into the experiment directory (or --out DIR): tables.md (Tables "
-        "I and II in the paper's layout where the grid plays any of the paper's settings, "
-        "ours beside the paper's number where they match, then every algorithm of the grid: "
+        "I and II in the paper's layout, unless every algorithm sets its own planner, ours "
+        "beside the paper's number where the settings match, then every algorithm of the grid: "
         "mean +- std over all evaluation "
         "episodes of all seeds; per task every algorithm with its simulator steps per executed "
         "action, best first; and the jobs' time), scores.png (the same as bars), budget.png "

@@ -624,7 +624,8 @@ def write_report(
     unfinished = unfinished_jobs(experiment)
     order = grid_order(experiment)
     text = "# Results\n\n"
-    if any(paper_column(r) for r in results + unfinished):  # else all "not in this grid"
+    # a comparison of planners (every algorithm sets its own) has no cell in the paper's
+    if not all(r.get("planner") for r in results + unfinished):
         text += tables(results, budgets, unfinished, order) + "\n"
     text += budget_tables(results, unfinished, order)
     text += "\n![Return against simulator steps per executed action](budget.png)\n"
