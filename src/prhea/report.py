@@ -371,10 +371,13 @@ def job_time_table(
         tasks.sort(key=lambda t: order[0].index(t) if t in order[0] else len(order[0]))
         algos.sort(key=lambda a: order[1].index(a) if a in order[1] else len(order[1]))
 
+    times = {_key(r): job_time(experiment, [r]) for r in results}  # each run's files once
+
     def cell(runs: list[dict]) -> str:
         if not runs:
             return "-"
-        training, playing = job_time(experiment, runs)
+        training = sum(times[_key(r)][0] for r in runs)
+        playing = sum(times[_key(r)][1] for r in runs)
         text = duration_text(training + playing)
         if training:
             text += f" ({duration_text(training)} training)"
