@@ -2,6 +2,7 @@
 the planners' env seeds, its trajectories replaying to their returns."""
 
 import json
+import signal
 import zipfile
 
 import numpy as np
@@ -11,7 +12,15 @@ pytest.importorskip("stable_baselines3")
 
 from prhea.experiment import load_grid, run_experiment  # noqa: E402
 from prhea.play import replay_return  # noqa: E402
-from prhea.ppo import FILENAME, ZOO, PPOAgent, hyperparameters  # noqa: E402
+from prhea.ppo import (  # noqa: E402
+    CHECKPOINT,
+    FILENAME,
+    ZOO,
+    PPOAgent,
+    hyperparameters,
+    read_progress,
+    train_ppo,
+)
 from prhea.report import write_report  # noqa: E402
 
 GRID = """
@@ -74,3 +83,88 @@ def test_weights_of_another_task_are_refused(tmp_path):
     np.savez(path, header=np.frombuffer(json.dumps({"format": "x"}).encode(), np.uint8))
     with pytest.raises(CheckpointError, match="no PPO weights for Hopper-v5"):
         PPOAgent("Hopper-v5", path)
+
+
+# Small settings, so that a test runs many rollouts in seconds; Ant's observation reads
+# contact forces and its reward a position MuJoCo derived in the step before; Swimmer's two
+# envs step side by side (in episodes cut to 100 steps).
+SMALL = {"n_steps": 64, "batch_size": 32, "n_epochs": 2}
+RESUMED = [
+    ("Hopper-v5", SMALL, 640, {}),
+    ("Ant-v5", {**SMALL, "n_epochs": 1}, 384, {}),
+    ("Swimmer-v5", {**SMALL, "n_envs": 2}, 768, {"max_episode_steps": 100}),
+]
+
+
+def _weights(run_dir):
+    with np.load(run_dir / FILENAME, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files if k != "header"}
+
+
+def _rows_but_wall(run_dir):
+    rows = read_progress(run_dir / "progress.csv")
+    return [{k: v for k, v in row.items() if k != "wall_s"} for row in rows]
+
+
+def _assert_same_training(a, b):
+    wa, wb = _weights(a), _weights(b)
+    assert wa.keys() == wb.keys()
+    for name in wa:
+        np.testing.assert_array_equal(wa[name], wb[name], err_msg=name)
+    assert _rows_but_wall(a) == _rows_but_wall(b) and len(_rows_but_wall(a)) >= 3
+
+
+@pytest.mark.parametrize(("env_id", "overrides", "budget", "env_kwargs"), RESUMED)
+def test_a_stopped_ppo_training_resumes_to_the_same_weights(
+    tmp_path, env_id, overrides, budget, env_kwargs
+):
+    whole, stopped = tmp_path / "whole", tmp_path / "stopped"
+    settings = {"overrides": overrides, "env_kwargs": env_kwargs}
+    assert train_ppo(env_id, 3, budget, whole, **settings)
+    signalled = []
+
+    def stop_once(steps):  # SIGTERM as the grid sends it, mid-rollout and mid-episode
+        if steps > budget // 2 and not signalled:
+            signalled.append(steps)
+            signal.raise_signal(signal.SIGTERM)
+
+    assert not train_ppo(env_id, 3, budget, stopped, progress=stop_once, **settings)
+    assert (stopped / CHECKPOINT).exists() and not (stopped / FILENAME).exists()
+    assert train_ppo(env_id, 3, budget, stopped, **settings)
+    assert not (stopped / CHECKPOINT).exists()  # the weights are the result; it is removed
+    _assert_same_training(whole, stopped)
+
+
+def test_a_killed_ppo_training_resumes_from_its_last_checkpoint(tmp_path):
+    env_id, overrides, budget, _ = RESUMED[0]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert train_ppo(env_id, 4, budget, whole, overrides=overrides)
+
+    class KilledError(Exception):
+        pass
+
+    def kill(steps):
+        if steps == 300:
+            raise KilledError
+
+    # a checkpoint at every rollout's start; the kill comes 44 steps after the last one, so
+    # the progress rows written since are dropped and written again
+    with pytest.raises(KilledError):
+        train_ppo(env_id, 4, budget, killed, progress=kill, overrides=overrides,
+                  checkpoint_every_s=0)  # fmt: skip
+    assert train_ppo(env_id, 4, budget, killed, overrides=overrides)
+    _assert_same_training(whole, killed)
+
+
+def test_a_checkpoint_of_other_settings_is_refused(tmp_path):
+    from prhea.checkpoint import CheckpointError
+
+    env_id, overrides, budget, _ = RESUMED[0]
+
+    def stop_early(steps):
+        if steps == 70:
+            signal.raise_signal(signal.SIGINT)
+
+    assert not train_ppo(env_id, 0, budget, tmp_path, progress=stop_early, overrides=overrides)
+    with pytest.raises(CheckpointError, match="other settings \\(seed\\); remove it"):
+        train_ppo(env_id, 1, budget, tmp_path, overrides=overrides)

@@ -26,6 +26,14 @@ def atomic_write_bytes(path: Path, payload: bytes) -> None:
         raise
 
 
+def keep_rows(path: Path, header: str, rows: int) -> None:
+    """Rewrite a CSV file as `header` and its first `rows` rows: drop rows written after a
+    checkpoint and any row torn by a kill (a last line without its newline)."""
+    lines = path.read_text().splitlines(keepends=True) if path.exists() else []
+    kept = [line for line in lines[1 : 1 + rows] if line.endswith("\n")]
+    atomic_write_bytes(path, (header + "\n" + "".join(kept)).encode())
+
+
 def default_mode(path: Path) -> None:
     """mkstemp makes files private (0600); give them the mode a plain open() would."""
     umask = os.umask(0)

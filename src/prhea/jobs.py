@@ -85,7 +85,10 @@ class PPOKind:
         run_dir = folder / "train"
         if (run_dir / FILENAME).exists():
             return
-        train_ppo(job.task, job.seed, job.budget, run_dir, threads, env_kwargs=job.env_kwargs)
+        if not train_ppo(
+            job.task, job.seed, job.budget, run_dir, threads, env_kwargs=job.env_kwargs
+        ):
+            raise JobInterruptedError(f"{job.key}: training stopped; rerun to resume it")
 
     def agent(self, job: Job, folder: Path, threads: int):
         from prhea.ppo import PPOAgent

@@ -10,7 +10,9 @@ PyTorch as well, and on Zoo's Hopper settings it trained slower here (docs/bench
 Weights are stored without pickle: `ppo.npz` holds the policy's tensors by name, the
 observation normaliser's statistics (the Zoo normalises MuJoCo observations and rewards
 with `VecNormalize`) and a JSON header with the hyperparameters, which rebuild the policy.
-An interrupted PPO training starts again from zero (1M steps take about 20 minutes).
+A training checkpoints its whole state every minute and when it is asked to stop
+(`ppo-checkpoint.npz`, no pickle either), and goes on from there to the same weights as a
+run never stopped: 1M steps took 1-2 hours on this project's loaded 2-core machine.
 """
 
 from __future__ import annotations
@@ -25,11 +27,16 @@ from typing import Any
 
 import numpy as np
 
-from prhea.files import atomic_write_bytes
+from prhea import checkpoint
+from prhea.files import atomic_write_bytes, keep_rows
 from prhea.play import Episode, StepCallback, episode_limit
 from prhea.sim import make_env
+from prhea.sim.envcopy import fixed_size_fields
+from prhea.stopping import handling
 
 FILENAME = "ppo.npz"
+CHECKPOINT = "ppo-checkpoint.npz"
+CHECKPOINT_EVERY_S = 60.0
 FORMAT = "prhea-ppo"
 PROGRESS_COLUMNS = ("sim_steps", "executed_steps", "wall_s", "score", "episode", "length")
 
@@ -123,56 +130,270 @@ def train_ppo(
     threads: int = 1,
     progress: Callable[[int], None] | None = None,
     env_kwargs: dict[str, Any] | None = None,
-) -> None:
+    overrides: dict[str, Any] | None = None,
+    checkpoint_every_s: float = CHECKPOINT_EVERY_S,
+) -> bool:
     """Train PPO for `budget` env steps; writes `run_dir/config.json`, `progress.csv` (a
-    row per finished training episode, as p-RHEA's) and the weights `ppo.npz`."""
+    row per finished training episode, as p-RHEA's) and, once done, the weights `ppo.npz`.
+
+    Every `checkpoint_every_s` (at the start of a rollout) and when SIGINT or SIGTERM asks
+    it to stop, the whole training state goes to `ppo-checkpoint.npz`; a call on a run
+    directory that holds one goes on from it, to the same weights as a run never stopped
+    (same threads). `overrides` replace some of the Zoo's settings (for tests). Returns True
+    once the budget is spent, False when a stop signal ended it first."""
     sb3, torch = _sb3()
     from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     torch.set_num_threads(max(1, threads))
-    hp = hyperparameters(env_id)
+    hp = {**hyperparameters(env_id), **(overrides or {})}
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    env_kwargs = dict(env_kwargs or {})
     config = {
         "env_id": env_id,
         "seed": seed,
         "budget": budget,
         "hyperparameters": hp,
-        "env_kwargs": env_kwargs,
+        "env_kwargs": dict(env_kwargs or {}),
     }
+    saved = _read_checkpoint(run_dir / CHECKPOINT, config)
     atomic_write_bytes(run_dir / "config.json", json.dumps({"config": config}, indent=2).encode())
-    # The Zoo normalises the rewards with the task's own discount
-    venv = VecNormalize(
-        DummyVecEnv([lambda: Monitor(make_env(env_id, **env_kwargs))] * int(hp.get("n_envs", 1))),
-        gamma=float(hp.get("gamma", 0.99)),
-    )
+    venv = _training_env(env_id, hp, config["env_kwargs"])
     venv.seed(seed)
     model = _build(env_id, venv, hp, seed)
     progress_csv = run_dir / "progress.csv"
-    atomic_write_bytes(progress_csv, (",".join(PROGRESS_COLUMNS) + "\n").encode())
-    started, episodes = time.perf_counter(), [0]
+    counters = {"episodes": 0, "wall_s": 0.0}
+    if saved is None:
+        atomic_write_bytes(progress_csv, (",".join(PROGRESS_COLUMNS) + "\n").encode())
+    else:
+        counters = _restore_training(model, venv, *saved)
+        keep_rows(progress_csv, ",".join(PROGRESS_COLUMNS), counters["episodes"])
+    started = time.perf_counter() - counters["wall_s"]
+    state = {"saved_at": time.perf_counter(), "stop": False, "stopped": False}
+
+    def save() -> None:
+        counters["wall_s"] = round(time.perf_counter() - started, 3)
+        _save_training(run_dir / CHECKPOINT, config, model, venv, counters)
+        state["saved_at"] = time.perf_counter()
 
     class Progress(BaseCallback):
+        def _on_rollout_start(self) -> None:
+            # between rollouts the state is whole: the rollout buffer is empty
+            if state["stop"] or time.perf_counter() - state["saved_at"] >= checkpoint_every_s:
+                save()
+                state["stopped"] = state["stop"]
+
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
                 if "episode" in info:
-                    episodes[0] += 1
+                    counters["episodes"] += 1
                     steps, wall = self.num_timesteps, round(time.perf_counter() - started, 3)
-                    row = (steps, steps, wall, info["episode"]["r"], episodes[0])
+                    row = (steps, steps, wall, info["episode"]["r"], counters["episodes"])
                     with open(progress_csv, "a") as f:
                         f.write(",".join(map(str, (*row, info["episode"]["l"]))) + "\n")
             if progress is not None:
                 progress(self.num_timesteps)
-            return True
+            return not state["stopped"]
+
+    def request_stop(signum, frame) -> None:
+        state["stop"] = True
 
     try:
-        model.learn(budget, callback=Progress())
-        save_ppo(run_dir / FILENAME, env_id, model, venv, hp, seed, env_kwargs)
+        with handling(request_stop):
+            model.learn(
+                budget - model.num_timesteps, callback=Progress(), reset_num_timesteps=False
+            )
+        if state["stopped"]:
+            return False
+        save_ppo(run_dir / FILENAME, env_id, model, venv, hp, seed, config["env_kwargs"])
+        (run_dir / CHECKPOINT).unlink(missing_ok=True)
+        return True
     finally:
         venv.close()
+
+
+def _training_env(env_id: str, hp: dict[str, Any], env_kwargs: dict[str, Any]):
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    # The Zoo normalises the rewards with the task's own discount
+    return VecNormalize(
+        DummyVecEnv([lambda: Monitor(make_env(env_id, **env_kwargs))] * int(hp.get("n_envs", 1))),
+        gamma=float(hp.get("gamma", 0.99)),
+    )
+
+
+def _wrapper(env, kind):
+    """The wrapper of type `kind` in `env`'s chain."""
+    while not isinstance(env, kind):
+        env = env.env
+    return env
+
+
+def _save_training(
+    path: Path, config: dict[str, Any], model, venv, counters: dict[str, Any]
+) -> None:
+    """Everything a rollout reads, taken between two rollouts: the networks, Adam's state,
+    the normalisers, the last observations, each env mid-episode (every MjData array the
+    model sizes, its step count, its episode's rewards so far, its reset generator) and the
+    torch, NumPy and Python generators that PPO samples from."""
+    import random
+
+    import torch
+    from gymnasium.wrappers import TimeLimit
+    from stable_baselines3.common.monitor import Monitor
+
+    arrays = {f"policy/{k}": v.detach().cpu().numpy() for k, v in model.policy.state_dict().items()}
+    optimizer = model.policy.optimizer.state_dict()
+    for index, slots in optimizer["state"].items():
+        for name, value in slots.items():
+            arrays[f"opt/{index}/{name}"] = value.detach().cpu().numpy()
+    arrays["last_obs"] = np.asarray(model._last_obs)
+    arrays["last_episode_starts"] = np.asarray(model._last_episode_starts)
+    arrays["last_original_obs"] = np.asarray(model._last_original_obs)
+    for name in ("obs_rms", "ret_rms"):
+        rms = getattr(venv, name)
+        arrays[f"{name}/mean"] = np.asarray(rms.mean, dtype=np.float64)
+        arrays[f"{name}/var"] = np.asarray(rms.var, dtype=np.float64)
+        arrays[f"{name}/count"] = np.asarray(rms.count, dtype=np.float64)
+    arrays["vecnormalize/returns"] = np.asarray(venv.returns)
+    arrays["vecnormalize/old_obs"] = np.asarray(venv.old_obs)
+    arrays["vecnormalize/old_reward"] = np.asarray(venv.old_reward)
+    arrays["rng/torch"] = torch.get_rng_state().numpy()
+    _, keys, pos, has_gauss, cached_gaussian = np.random.get_state()
+    arrays["rng/numpy"] = np.asarray(keys)
+    version, python_state, gauss_next = random.getstate()
+    arrays["rng/python"] = np.asarray(python_state, dtype=np.int64)
+    envs = []
+    for i, env in enumerate(venv.venv.envs):
+        data = env.unwrapped.data
+        for name in fixed_size_fields(env.unwrapped.model):
+            arrays[f"env{i}/data/{name}"] = np.array(getattr(data, name))
+        monitor = _wrapper(env, Monitor)
+        envs.append(
+            {
+                "elapsed_steps": int(_wrapper(env, TimeLimit)._elapsed_steps),
+                "rewards": [float(r) for r in monitor.rewards],
+                "total_steps": int(monitor.total_steps),
+                "reset_rng": checkpoint.rng_state(env.unwrapped.np_random),
+            }
+        )
+    header = {
+        "kind": "ppo-training",
+        "env_id": config["env_id"],
+        "config": config,
+        "num_timesteps": int(model.num_timesteps),
+        "n_updates": int(model._n_updates),
+        "counters": counters,
+        "optimizer_groups": optimizer["param_groups"],
+        "rng": {
+            "numpy": {"pos": int(pos), "has_gauss": int(has_gauss), "cached": cached_gaussian},
+            "python": {"version": version, "gauss_next": gauss_next},
+        },
+        "envs": envs,
+    }
+    checkpoint.save(path, header, arrays)
+
+
+def _read_checkpoint(path: Path, config: dict[str, Any]):
+    """The (header, arrays) of a PPO checkpoint for this very training, or None where there
+    is none; a checkpoint of other settings is an error."""
+    if not path.exists():
+        return None
+    header, arrays = checkpoint.load(path)
+    if header.get("kind") != "ppo-training":
+        raise checkpoint.CheckpointError(f"{path} is no PPO training checkpoint")
+    saved = header.get("config")
+    if saved != json.loads(json.dumps(config)):
+        changed = sorted(k for k in config if saved is None or saved.get(k) != config[k])
+        raise checkpoint.CheckpointError(
+            f"{path} was written with other settings ({', '.join(changed)}); "
+            "remove it to train from scratch"
+        )
+    return header, arrays
+
+
+def _restore_training(model, venv, header: dict[str, Any], arrays: dict[str, np.ndarray]):
+    """Put `_save_training`'s state back into a freshly built model and env."""
+    import random
+
+    import torch
+    from gymnasium.wrappers import TimeLimit
+    from stable_baselines3.common.monitor import Monitor
+
+    try:
+        venv.reset()  # the wrappers need one; everything it changed is overwritten below
+        policy = {
+            k.removeprefix("policy/"): torch.from_numpy(v.copy())
+            for k, v in arrays.items()
+            if k.startswith("policy/")
+        }
+        model.policy.load_state_dict(policy)
+        slots: dict[int, dict[str, Any]] = {}
+        for key, value in arrays.items():
+            if key.startswith("opt/"):
+                _, index, name = key.split("/")
+                slots.setdefault(int(index), {})[name] = torch.from_numpy(value.copy())
+        groups = [
+            {**g, "betas": tuple(g["betas"])} if "betas" in g else g
+            for g in header["optimizer_groups"]
+        ]
+        model.policy.optimizer.load_state_dict({"state": slots, "param_groups": groups})
+        model.num_timesteps = int(header["num_timesteps"])
+        model._n_updates = int(header["n_updates"])
+        model._last_obs = arrays["last_obs"].copy()
+        model._last_episode_starts = arrays["last_episode_starts"].copy()
+        model._last_original_obs = arrays["last_original_obs"].copy()
+        for name in ("obs_rms", "ret_rms"):
+            rms = getattr(venv, name)
+            rms.mean = arrays[f"{name}/mean"].copy()
+            rms.var = arrays[f"{name}/var"].copy()
+            rms.count = float(arrays[f"{name}/count"])
+        venv.returns = arrays["vecnormalize/returns"].copy()
+        venv.old_obs = arrays["vecnormalize/old_obs"].copy()
+        venv.old_reward = arrays["vecnormalize/old_reward"].copy()
+        torch.set_rng_state(torch.from_numpy(arrays["rng/torch"].copy()))
+        numpy_rng = header["rng"]["numpy"]
+        np.random.set_state(
+            (
+                "MT19937",
+                arrays["rng/numpy"].astype(np.uint32),
+                numpy_rng["pos"],
+                numpy_rng["has_gauss"],
+                numpy_rng["cached"],
+            )
+        )
+        python_rng = header["rng"]["python"]
+        random.setstate(
+            (
+                python_rng["version"],
+                tuple(int(x) for x in arrays["rng/python"]),
+                python_rng["gauss_next"],
+            )
+        )
+        if len(header["envs"]) != len(venv.venv.envs):
+            raise ValueError("another number of envs")
+        for i, (env, saved) in enumerate(zip(venv.venv.envs, header["envs"], strict=True)):
+            data = env.unwrapped.data
+            for name in fixed_size_fields(env.unwrapped.model):
+                target, value = getattr(data, name), arrays[f"env{i}/data/{name}"]
+                if target.shape != value.shape:
+                    raise ValueError(f"env{i}/data/{name} has shape {value.shape}")
+                target[...] = value
+            _wrapper(env, TimeLimit)._elapsed_steps = int(saved["elapsed_steps"])
+            monitor = _wrapper(env, Monitor)
+            monitor.rewards = [float(r) for r in saved["rewards"]]
+            monitor.total_steps = int(saved["total_steps"])
+            env.unwrapped.np_random = checkpoint.restore_rng(saved["reset_rng"])
+        return {
+            "episodes": int(header["counters"]["episodes"]),
+            "wall_s": float(header["counters"]["wall_s"]),
+        }
+    except (KeyError, ValueError, TypeError, RuntimeError) as exc:
+        if isinstance(exc, checkpoint.CheckpointError):
+            raise
+        raise checkpoint.CheckpointError(
+            f"PPO checkpoint does not fit this env or is incomplete ({exc})"
+        ) from None
 
 
 def save_ppo(

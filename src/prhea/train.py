@@ -38,7 +38,7 @@ from prhea import checkpoint
 from prhea.buffer import ReplayBuffer
 from prhea.config import MemoryBoundError, PlannerConfig, default_budget
 from prhea.events import ScalarWriter
-from prhea.files import atomic_write_bytes, save_png
+from prhea.files import atomic_write_bytes, keep_rows, save_png
 from prhea.learner import make_learner
 from prhea.locks import DirectoryLock
 from prhea.mlp import mlp_forward
@@ -574,7 +574,7 @@ class Trainer:
                 f"checkpoint does not fit this env or is incomplete ({exc})"
             ) from None
         self.prior.update(self.learner.params)
-        _truncate_progress(self.run_dir / "progress.csv", rows)
+        keep_rows(self.run_dir / "progress.csv", ",".join(PROGRESS_COLUMNS), rows)
 
 
 def _restore_time_limit(env: Any, steps: int) -> None:
@@ -585,15 +585,6 @@ def _restore_time_limit(env: Any, steps: int) -> None:
         if isinstance(env, TimeLimit):
             env._elapsed_steps = steps
         env = getattr(env, "env", None)
-
-
-def _truncate_progress(path: Path, rows: int) -> None:
-    """Keep the header and the first `rows` rows: drop rows written after the checkpoint and
-    any row torn by a kill."""
-    lines = path.read_text().splitlines(keepends=True) if path.exists() else []
-    header = ",".join(PROGRESS_COLUMNS) + "\n"
-    kept = [line for line in lines[1 : 1 + rows] if line.endswith("\n")]
-    atomic_write_bytes(path, (header + "".join(kept)).encode())
 
 
 def draw_curve(progress_csv: Path, out: Path, env_id: str) -> None:

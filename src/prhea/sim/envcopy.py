@@ -28,7 +28,7 @@ from prhea.sim.mujoco import FULLPHYSICS, ForwardModel, SimState, run_workers
 from prhea.sim.tasks import Record, Task
 
 
-def _fixed_size_fields(model: Any) -> tuple[str, ...]:
+def fixed_size_fields(model: Any) -> tuple[str, ...]:
     """The MjData arrays whose size the model fixes: those a fresh MjData already has. (The
     ones sized per step, the contacts' and constraints', are empty in a fresh MjData.)"""
     fresh = mujoco.MjData(model)
@@ -65,7 +65,7 @@ class EnvCopyModel(ForwardModel):
         super().__init__(env, _GenericTask(env.unwrapped), threads)
         self._envs = [copy.deepcopy(self.env) for _ in range(self.threads)]
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
-        self._data_fields = _fixed_size_fields(self.model)
+        self._data_fields = fixed_size_fields(self.model)
 
     def restore(self, data: Any, state: SimState) -> None:
         """Put a captured state back into an env's MjData: the whole MjData copy."""
