@@ -22,6 +22,7 @@ from prhea.locks import DirectoryLock, LockedError
 
 HEAD = "tasks = ['Hopper-v5']\nseeds = [0]\n"
 RHEA = "[[algos]]\nname = 'r'\nalgo = 'rhea'\n"
+WALL_COLUMNS = ("wall_s", "sim_steps_per_s", "learn_s")
 
 
 def run_cli(*args, **kwargs):
@@ -308,3 +309,44 @@ def test_a_partial_episode_of_the_earlier_format_goes_on(tmp_path):
         partial.write_bytes(buffer.getvalue())
         resumed = agent.play_resumable(partial, 3, 10)
     np.testing.assert_array_equal(resumed.actions, whole.actions)
+
+
+def test_a_training_given_another_budget_goes_on_to_it_and_plays_again(tmp_path):
+    algo = (
+        "[[algos]]\nname = 'p'\nalgo = 'prhea'\nhorizon = 4\ngenerations = 2\n"
+        "train = { horizon = 4, generations = 2, replay_start = 40, batch_size = 8, "
+        "updates_per_cycle = 2, max_episode_steps = 20 }\n"
+    )
+    grid = HEAD + "episodes = 1\nmax_steps = 4\n" + algo
+    out, direct = tmp_path / "exp", tmp_path / "direct"
+    run_experiment(load_grid(write(tmp_path, grid + "budget = 1200\n", "a.toml")), out)
+    job = out / "Hopper-v5/p/seed0"
+    played = json.loads((job / "results.json").read_text())["episodes"]
+    longer = load_grid(write(tmp_path, grid + "budget = 3000\n", "b.toml"))
+    assert changed_jobs(jobs_of(longer), out) == {}  # no change to refuse: it trains on
+    (result,) = run_experiment(longer, out)
+    straight = experiment.run_job(jobs_of(longer)[0], direct / "Hopper-v5/p/seed0", 1)
+
+    def returns(episodes):
+        return [e["return"] for e in episodes]
+
+    assert result["budget"] == 3000
+    assert returns(result["episodes"]) == returns(straight["episodes"])
+    assert returns(result["episodes"]) != returns(played)  # the new networks played again
+
+    def rows(folder):
+        lines = (folder / "Hopper-v5/p/seed0/train/progress.csv").read_text().splitlines()
+        header = lines[0].split(",")
+        keep = [i for i, name in enumerate(header) if name not in WALL_COLUMNS]
+        return [[line.split(",")[i] for i in keep] for line in lines[1:]]
+
+    assert rows(out) == rows(direct) and len(rows(out)) >= 3
+    with (
+        np.load(job / "train/checkpoint.npz") as a,
+        np.load(direct / "Hopper-v5/p/seed0/train/checkpoint.npz") as b,
+    ):
+        params = [k for k in a.files if k.startswith("params/")]
+        assert params and all(np.array_equal(a[k], b[k]) for k in params)
+    # fewer steps than it has simulated cannot be undone: that is a change
+    shorter = load_grid(write(tmp_path, grid + "budget = 600\n", "c.toml"))
+    assert changed_jobs(jobs_of(shorter), out) == {"Hopper-v5/p/seed0": ["budget 3000 -> 600"]}

@@ -417,7 +417,9 @@ def build_parser() -> argparse.ArgumentParser:
         "running and an estimated time left. Ctrl-C or SIGTERM stops the grid: running "
         "trainings checkpoint, and a rerun goes on from there. Each job directory remembers "
         "its settings (job.json): a rerun of an edited grid refuses the jobs whose settings "
-        "changed, unless --force; a job given more episodes plays the missing ones. One "
+        "changed, unless --force; a job given more episodes plays the missing ones, and a "
+        "p-RHEA job given another training budget (no less than it has trained) trains on "
+        "to it and plays again. One "
         "prhea experiment at a time may write an experiment directory.",
     )
     experiment.add_argument("grid", type=Path, help="grid file (TOML), e.g. examples/small.toml")

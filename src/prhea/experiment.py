@@ -6,7 +6,8 @@ settings), `train/` (a training run, for p-RHEA and PPO), `episodes/` and `resul
 an interrupted training run is resumed (`prhea.train`), and an interrupted job replays only
 its unfinished episodes, a long episode from where it stopped. A rerun of an edited grid is
 checked against each job's `job.json`: a job whose settings changed is refused (or, with
-`force`, deleted and run again); a job given more episodes plays the missing ones. Jobs run
+`force`, deleted and run again); a job given more episodes plays the missing ones, and a
+p-RHEA job given another budget, no less than it has trained, trains on to it. Jobs run
 the most work first, with the machine's cores split between the concurrent jobs, and one
 `prhea experiment` at a time holds an experiment directory. `prhea.timeleft` reads the time
 left off the jobs' files; Ctrl-C or SIGTERM stops the grid and its running jobs cleanly.
@@ -95,10 +96,23 @@ def changed_jobs(jobs: list[Job], out: Path) -> dict[str, list[str]]:
                 continue
             if key == "episodes" and isinstance(old, int) and new > old:
                 continue
+            if key == "budget" and _trains_on(job, folder):
+                continue
             diffs.append(f"{key} {_short(old)} -> {_short(new)}")
         if diffs:
             changed[job.key] = diffs
     return changed
+
+
+def _trains_on(job: Job, folder: Path) -> bool:
+    """Whether a p-RHEA job's training can go on (or stop) at the job's budget, another than
+    it ran with: it has not simulated more steps than that yet. Its run resumes to the new
+    budget, as a run made with it from the start would be, and the networks it ends with
+    play the episodes again (`_open_jobs`)."""
+    if job.algo.kind != "prhea":
+        return False
+    trained, _ = training_progress(folder / "train")
+    return trained <= job.budget
 
 
 def _short(value: Any) -> str:
@@ -152,6 +166,12 @@ def _open_jobs(jobs: list[Job], out: Path, force: bool) -> None:
             results = folder / "results.json"
             if results.exists() and len(json.loads(results.read_text())["episodes"]) < job.episodes:
                 results.unlink()  # more episodes asked for: the job plays the missing ones
+            trained_for = saved_budget(folder)
+            if job.algo.kind == "prhea" and trained_for not in (None, job.budget):
+                # another budget: the training goes on to it, and the networks it ends with
+                # play the episodes again
+                results.unlink(missing_ok=True)
+                shutil.rmtree(folder / "episodes", ignore_errors=True)
             atomic_write_bytes(folder / JOB_FILE, json.dumps(job.settings(), indent=1).encode())
 
 

@@ -51,7 +51,8 @@ class PRHEAKind:
 
         run_dir = folder / "train"
         if (run_dir / "checkpoint.npz").exists():
-            trainer = Trainer.resume(run_dir, threads)
+            # a grid given another budget for the job goes on (or stops) at that one
+            trainer = Trainer.resume(run_dir, threads, budget=job.budget)
         else:
             # the planner table sets the optimiser for training too; train overrides it
             settings = {**job.algo.planner, **job.algo.train}
