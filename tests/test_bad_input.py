@@ -24,6 +24,9 @@ def run_cli(*args):
         (["play", "Hopper-v5", "--episodes", "-1"], "--episodes"),
         (["play", "Hopper-v5", "--generations", "abc"], "--generations"),
         (["bench", "NoSuchEnv-v5"], "unknown environment"),
+        (["bench", "Hopper-v5", "--training", "/no/such/run"], "no training run to bench"),
+        (["bench", "Hopper-v5", "--training", "x", "--horizon", "5"], "--horizon: with --training"),
+        (["bench", "Hopper-v5", "--training", "x", "--cycles", "1"], "--cycles"),
         (["fly"], "invalid choice"),
         (["play", "foo:bar-v0"], "unknown environment"),
         (["play", "Hopper-v3"], "unknown environment"),  # gymnasium's message spans lines

@@ -88,6 +88,7 @@ def no_work(monkeypatch, tmp_path):
     monkeypatch.setattr(prhea.experiment, "grid_status", _reached)
     monkeypatch.setattr(prhea.report, "write_report", _reached)
     monkeypatch.setattr(prhea.bench, "run_bench", _reached)
+    monkeypatch.setattr(prhea.bench, "run_training_bench", _reached)
 
 
 @settings(

@@ -234,3 +234,21 @@ def test_resume_rejects_a_bad_config_and_a_closed_model_refuses_to_run(tmp_path)
     (tmp_path / "run" / "config.json").write_text(json.dumps(config))
     with pytest.raises(checkpoint.CheckpointError, match="invalid"):
         Trainer.resume(tmp_path / "run")
+
+
+def test_a_training_run_is_benched_on_a_copy_of_itself(tmp_path):
+    from prhea.bench import run_training_bench
+
+    config = TrainConfig(**{**TINY, "budget": 4_000})
+    Trainer.create(config, tmp_path / "run", threads=1).run()
+    files = {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.is_file()}
+    ticks = []
+    run = tmp_path / "run"
+    result = run_training_bench("InvertedPendulum-v5", run, 3, 1, progress=lambda: ticks.append(1))
+    assert len(ticks) == 4  # a warm-up cycle, then the 3 timed ones
+    assert result.training > 0 and result.raw > 0 and 0 < result.learn_share < 1
+    assert result.as_dict()["training_vs_raw"] == round(result.training / result.raw, 3)
+    # the run itself is left as it was: it trains on from where it stopped
+    assert {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.is_file()} == files
+    with pytest.raises(checkpoint.CheckpointError, match="is a run of 'InvertedPendulum-v5'"):
+        run_training_bench("Hopper-v5", tmp_path / "run", cycles=2)

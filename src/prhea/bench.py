@@ -13,9 +13,14 @@ The three are interleaved state by state so that machine noise hits them alike.
 
 from __future__ import annotations
 
+import json
+import shutil
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import mujoco
@@ -204,3 +209,117 @@ def run_bench(
         simulate_share=simulate_seconds / totals["planner"][1],
         optimizer=config.optimizer,
     )
+
+
+@dataclass(frozen=True)
+class TrainingBenchResult:
+    """A training run's own loop against raw MuJoCo on the states it trains on."""
+
+    env_id: str
+    threads: int
+    cycles: int
+    training: float
+    raw: float
+    learn_share: float
+
+    def as_dict(self) -> dict:
+        return {
+            "env": self.env_id,
+            "threads": self.threads,
+            "cycles": self.cycles,
+            "training_steps_per_s": round(self.training, 1),
+            "raw_mujoco_steps_per_s": round(self.raw, 1),
+            "training_vs_raw": round(self.training / self.raw, 3),
+            "learning_share": round(self.learn_share, 3),
+        }
+
+
+TRAINING_FILES = ("config.json", "checkpoint.npz", "progress.csv")
+
+
+def check_training_run(run_dir: Path, env_id: str) -> None:
+    """A `CheckpointError` unless `run_dir` holds a training run of `env_id`."""
+    from prhea.checkpoint import CheckpointError
+
+    if not (run_dir / "checkpoint.npz").exists():
+        raise CheckpointError(f"no training run to bench at {run_dir} (no checkpoint.npz)")
+    try:
+        saved = json.loads((run_dir / "config.json").read_text())["config"]["env_id"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{run_dir} has no readable config.json ({exc})") from None
+    if saved != env_id:
+        raise CheckpointError(f"{run_dir} is a run of {saved!r}, not {env_id!r}")
+
+
+def run_training_bench(
+    env_id: str,
+    run_dir: Path,
+    cycles: int = 100,
+    threads: int | None = None,
+    seed: int = 0,
+    progress: Callable[[], None] | None = None,
+) -> TrainingBenchResult:
+    """Resume a copy of the training run `run_dir` for `cycles` cycles of Algorithm 1
+    (planning, the executed steps, learning, progress rows) and, after each cycle, time raw
+    MuJoCo on the state the next cycle starts from: as many sequences of random actions as
+    a cycle's NG generations of NP x H. The two alternate cycle by cycle, so that machine
+    noise hits them alike; the run itself is not touched.
+
+    The first cycle is a warm-up and not timed; checkpoint writes (every 5 minutes in a real
+    run, well under 1% of its time) are left out of the copy."""
+    from prhea.train import Trainer
+
+    run_dir = Path(run_dir)
+    check_training_run(run_dir, env_id)
+    with tempfile.TemporaryDirectory(prefix="prhea-bench-") as folder:
+        copy = Path(folder) / "run"
+        copy.mkdir()
+        for name in TRAINING_FILES:
+            if (run_dir / name).exists():
+                shutil.copy2(run_dir / name, copy / name)
+        config_path = copy / "config.json"
+        saved = json.loads(config_path.read_text())
+        saved["config"].update(checkpoint_every_cycles=10**9, checkpoint_every_minutes=1e9)
+        config_path.write_text(json.dumps(saved))
+        trainer = Trainer.resume(copy, threads, budget=2**62)
+        model, planner = trainer.model, trainer.planner
+        raw = RawMujoco(model.model, model.frame_skip, model.threads)
+        rng = np.random.default_rng(seed)
+        controls = planner.controls
+        span, center = controls.high - controls.low, (controls.high + controls.low) / 2
+        rows = planner.population_size
+        totals = {"raw_steps": 0, "raw_s": 0.0, "training_s": 0.0}
+        marks: dict[str, Any] = {}
+
+        def after_cycle(counters, rate) -> None:
+            now = time.perf_counter()
+            if marks:
+                totals["training_s"] += now - marks["left"]
+            else:  # the end of the warm-up cycle
+                marks.update(steps=counters.sim_steps, learn_s=counters.learn_s)
+            state = model.capture(trainer.env.unwrapped.data)
+            t0 = time.perf_counter()
+            for _ in range(planner.config.generations):
+                params = center + 0.3 * span * rng.standard_normal((rows, controls.dim))
+                actions = controls.actions(np.clip(params, controls.low, controls.high))
+                totals["raw_steps"] += raw.run(state, actions)
+            totals["raw_s"] += time.perf_counter() - t0
+            marks["counters"] = counters
+            if progress is not None:
+                progress()
+            marks["left"] = time.perf_counter()
+
+        try:
+            trainer.run(progress=after_cycle, stop_after_cycles=cycles + 1)
+        finally:
+            raw.close()
+        counters = marks["counters"]
+        steps = counters.sim_steps - marks["steps"]
+        return TrainingBenchResult(
+            env_id=env_id,
+            threads=model.threads,
+            cycles=cycles,
+            training=steps / totals["training_s"],
+            raw=totals["raw_steps"] / totals["raw_s"],
+            learn_share=(counters.learn_s - marks["learn_s"]) / totals["training_s"],
+        )

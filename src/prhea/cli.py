@@ -495,7 +495,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="measure planner, raw MuJoCo and Gymnasium-loop throughput",
         description="Measure, in one run on states of a real episode, the simulator steps/s "
         "of the planner, of raw MuJoCo (mujoco.rollout, same threads) and of the original's "
-        "Gymnasium set_state + step loop, and print their ratios.",
+        "Gymnasium set_state + step loop, and print their ratios. With --training RUN_DIR, "
+        "measure a training run's own loop against raw MuJoCo on the states it trains on.",
     )
     bench.add_argument("env_id", help="Gymnasium id, e.g. Hopper-v5")
     bench.add_argument(
@@ -519,6 +520,21 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATH",
         default=None,
         help="time p-RHEA with this run's learned prior, on the states of a p-RHEA episode",
+    )
+    bench.add_argument(
+        "--training",
+        metavar="RUN_DIR",
+        type=Path,
+        default=None,
+        help="time a training run instead: --cycles cycles of its own loop (planning, "
+        "executed steps, learning) on a copy of it, each followed by raw MuJoCo on the state "
+        "the next cycle starts from; the run's settings decide the planner",
+    )
+    bench.add_argument(
+        "--cycles",
+        type=_at_least(2),
+        default=100,
+        help="with --training: training cycles to time (default 100; one more warms up)",
     )
     bench.add_argument(
         "--backend",
@@ -748,9 +764,15 @@ def _check_fits(env_id: str, config: PlannerConfig, env_kwargs: dict | None = No
         env.close()
 
 
+# What `bench --training` may be given besides the run; the run decides the planner
+TRAINING_BENCH_OPTIONS = ("env_id", "training", "cycles", "seed", "json", "threads")
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from prhea.bench import run_bench
 
+    if args.training is not None:
+        return _bench_training(args)
     if args.generations is None:
         args.generations = 5 if args.checkpoint else 20
     skip = ("horizon", "generations", "population_size")
@@ -787,6 +809,35 @@ def cmd_bench(args: argparse.Namespace) -> int:
         f"  planner / Gymnasium loop  {summary['planner_vs_gym_loop']:.3f}\n"
         f"  raw / Gymnasium loop      {summary['raw_vs_gym_loop']:.3f}\n"
         f"  planner time in simulation {summary['planner_time_in_simulation']:.1%}"
+    )
+    return 0
+
+
+def _bench_training(args: argparse.Namespace) -> int:
+    from prhea.bench import check_training_run, run_training_bench
+
+    other = sorted(set(args.explicit) - set(TRAINING_BENCH_OPTIONS) - {"command"})
+    if other:
+        flags = ", ".join("--" + name.replace("_", "-") for name in other)
+        raise UsageError(f"{flags}: with --training the run's own settings are timed")
+    check_training_run(args.training, args.env_id)
+    # one more cycle than timed: the first warms up
+    bar = _progress(args.cycles + 1, f"bench {args.env_id} training", args.json, unit="cycle")
+    result = run_training_bench(
+        args.env_id, args.training, args.cycles, args.threads, args.seed, lambda: bar.update(1)
+    )
+    bar.close()
+    summary = result.as_dict()
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(
+        f"{result.env_id} training ({args.training}), threads={result.threads}, "
+        f"{result.cycles} cycles\n"
+        f"  training       {result.training:10.0f} sim steps/s "
+        f"({result.learn_share:.1%} of it learning)\n"
+        f"  raw MuJoCo     {result.raw:10.0f} sim steps/s (the same states)\n"
+        f"  training / raw MuJoCo     {summary['training_vs_raw']:.3f}"
     )
     return 0
 
@@ -858,7 +909,9 @@ def main(argv: list[str] | None = None) -> int:
     _quiet_mujoco_warnings()
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "train" and args.resume is not None:
+    if (args.command == "train" and args.resume is not None) or (
+        args.command == "bench" and args.training is not None
+    ):
         args.explicit = _explicit_options(parser, argv)
     commands = {
         "play": cmd_play,
