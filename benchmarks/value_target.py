@@ -2,14 +2,15 @@
 
     .venv/bin/python benchmarks/value_target.py --env Walker2d-v5 --seeds 0 1
         [--budget 2500000] [--tau 0.02] [--runs DIR] [--use LABEL=RUN_DIR ...]
-        [--section VALUE_TARGET] [--figure docs/value_target.png]
+        [--given-only] [--section VALUE_TARGET] [--figure docs/value_target.png]
 
 For each seed, one `prhea train` run with the paper's targets and one with
 `--value-target-tau TAU`, into `--runs` (a run already there is resumed, or kept when it is
 finished). `--use paper/0=DIR` takes an existing run for that setting and seed instead (the
-grid's, say), read up to the same budget. From each run's progress.csv: its training-episode
-scores and value loss per window of simulator steps, as a table in the VALUE_TARGET section
-of docs/benchmarks.md and as docs/value_target.png.
+grid's, say), read up to the same budget; `--use LABEL/0=DIR` with another label adds a run
+of other settings, and `--given-only` trains nothing. From each run's progress.csv: its
+training-episode scores and value loss per window of simulator steps, as a table in the
+VALUE_TARGET section of docs/benchmarks.md and as docs/value_target.png.
 """
 
 from __future__ import annotations
@@ -66,6 +67,9 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=5, help="windows of the budget")
     parser.add_argument("--runs", type=Path, default=Path("runs/value-target"))
     parser.add_argument("--use", nargs="*", default=[], metavar="LABEL=RUN_DIR")
+    parser.add_argument(
+        "--given-only", action="store_true", help="train nothing: only the --use runs"
+    )
     parser.add_argument("--section", default="VALUE_TARGET")
     parser.add_argument("--figure", type=Path, default=FIGURE)
     args = parser.parse_args()
@@ -78,9 +82,15 @@ def main() -> None:
             if f"{name}/{seed}" in given:
                 runs[(label, seed)] = Path(given[f"{name}/{seed}"])
                 continue
+            if args.given_only:
+                continue
             out = args.runs / f"{args.env}-{name}-seed{seed}"
             train(args.env, seed, args.budget, tau, out)
             runs[(label, seed)] = out
+    for key, run in given.items():  # runs of other settings, under their own labels
+        label, seed = key.rsplit("/", 1)
+        if label not in ("paper", "lagged"):
+            runs[(label, int(seed))] = Path(run)
     series = {key: read(run, args.budget) for key, run in runs.items()}
     edges = np.linspace(0, args.budget, args.windows + 1)
     heads = [
@@ -90,6 +100,7 @@ def main() -> None:
         f"`.venv/bin/python benchmarks/value_target.py --env {args.env} --seeds "
         f"{' '.join(map(str, args.seeds))} --budget {args.budget} --tau {args.tau}"
         + (f" --windows {args.windows}" if args.windows != 5 else "")
+        + (" --given-only" if args.given_only else "")
         + (f" --use {' '.join(args.use)}" if args.use else "")
         + "`"
     )
