@@ -27,6 +27,7 @@ def run_cli(*args):
         (["bench", "Hopper-v5", "--training", "/no/such/run"], "no training run to bench"),
         (["bench", "Hopper-v5", "--training", "x", "--horizon", "5"], "--horizon: with --training"),
         (["bench", "Hopper-v5", "--training", "x", "--cycles", "1"], "--cycles"),
+        (["bench", "Hopper-v5", "--cycles", "5"], "--cycles: only with --training"),
         (["fly"], "invalid choice"),
         (["play", "foo:bar-v0"], "unknown environment"),
         (["play", "Hopper-v3"], "unknown environment"),  # gymnasium's message spans lines

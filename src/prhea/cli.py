@@ -773,6 +773,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     if args.training is not None:
         return _bench_training(args)
+    if "cycles" in args.explicit:
+        raise UsageError("--cycles: only with --training RUN_DIR")
     if args.generations is None:
         args.generations = 5 if args.checkpoint else 20
     skip = ("horizon", "generations", "population_size")
@@ -909,9 +911,7 @@ def main(argv: list[str] | None = None) -> int:
     _quiet_mujoco_warnings()
     parser = build_parser()
     args = parser.parse_args(argv)
-    if (args.command == "train" and args.resume is not None) or (
-        args.command == "bench" and args.training is not None
-    ):
+    if (args.command == "train" and args.resume is not None) or args.command == "bench":
         args.explicit = _explicit_options(parser, argv)
     commands = {
         "play": cmd_play,
