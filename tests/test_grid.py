@@ -319,8 +319,9 @@ def test_a_training_given_another_budget_goes_on_to_it_and_plays_again(tmp_path)
     )
     grid = HEAD + "episodes = 1\nmax_steps = 4\n" + algo
     out, direct = tmp_path / "exp", tmp_path / "direct"
-    run_experiment(load_grid(write(tmp_path, grid + "budget = 1200\n", "a.toml")), out)
     job = out / "Hopper-v5/p/seed0"
+    (first,) = jobs_of(load_grid(write(tmp_path, grid + "budget = 1200\n", "a.toml")))
+    experiment.run_job(first, job, 1)  # as the grid runs it, without the process pool
     played = json.loads((job / "results.json").read_text())["episodes"]
     longer = load_grid(write(tmp_path, grid + "budget = 3000\n", "b.toml"))
     assert changed_jobs(jobs_of(longer), out) == {}  # no change to refuse: it trains on
