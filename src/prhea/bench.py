@@ -99,6 +99,15 @@ class RawMujoco:
         self.pool.close()
 
 
+def random_sequences(controls: Any, rows: int, rng: np.random.Generator) -> np.ndarray:
+    """`rows` random vectors of the planner's parametrisation (`Planner.controls`) as
+    actions: per step, Gaussian actions; over knots, interpolated, as smooth as the
+    planner's, whose physics costs more per step."""
+    span, center = controls.high - controls.low, (controls.high + controls.low) / 2
+    params = center + 0.3 * span * rng.standard_normal((rows, controls.dim))
+    return controls.actions(np.clip(params, controls.low, controls.high))
+
+
 def gym_loop(env: gym.Env, state: SimState, actions: np.ndarray) -> int:
     """The original's evaluation: set_state(qpos, qvel) and env.step per individual."""
     unwrapped = env.unwrapped
@@ -149,15 +158,6 @@ def run_bench(
     rng = np.random.default_rng(seed + 1)
     shape = (planner.population_size, horizon, model.action_dim)
     controls = planner.controls
-    span = controls.high - controls.low
-    center = (controls.high + controls.low) / 2
-
-    def random_sequences() -> np.ndarray:
-        """Random vectors of the planner's parametrisation as actions (per step: Gaussian
-        actions; over knots: interpolated, as smooth as the planner's, whose physics costs
-        more per step)."""
-        params = center + 0.3 * span * rng.standard_normal((shape[0], controls.dim))
-        return controls.actions(np.clip(params, controls.low, controls.high))
 
     totals = {"planner": [0, 0.0], "raw": [0, 0.0], "gym": [0, 0.0]}
     simulate_seconds = 0.0
@@ -174,11 +174,11 @@ def run_bench(
             totals["planner"][0] += plan.sim_steps
             simulate_seconds += plan.sim_seconds
             for _ in range(generations):
-                actions = random_sequences()
+                actions = random_sequences(controls, shape[0], rng)
                 t0 = time.perf_counter()
                 totals["raw"][0] += raw.run(state, actions)
                 totals["raw"][1] += time.perf_counter() - t0
-            actions = random_sequences()
+            actions = random_sequences(controls, shape[0], rng)
             t0 = time.perf_counter()
             totals["gym"][0] += gym_loop(loop_env, state, actions)
             totals["gym"][1] += time.perf_counter() - t0
@@ -285,8 +285,6 @@ def run_training_bench(
         model, planner = trainer.model, trainer.planner
         raw = RawMujoco(model.model, model.frame_skip, model.threads)
         rng = np.random.default_rng(seed)
-        controls = planner.controls
-        span, center = controls.high - controls.low, (controls.high + controls.low) / 2
         rows = planner.population_size
         totals = {"raw_steps": 0, "raw_s": 0.0, "training_s": 0.0}
         marks: dict[str, Any] = {}
@@ -300,8 +298,7 @@ def run_training_bench(
             state = model.capture(trainer.env.unwrapped.data)
             t0 = time.perf_counter()
             for _ in range(planner.config.generations):
-                params = center + 0.3 * span * rng.standard_normal((rows, controls.dim))
-                actions = controls.actions(np.clip(params, controls.low, controls.high))
+                actions = random_sequences(planner.controls, rows, rng)
                 totals["raw_steps"] += raw.run(state, actions)
             totals["raw_s"] += time.perf_counter() - t0
             marks["counters"] = counters

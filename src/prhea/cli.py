@@ -797,10 +797,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     )
     bar.close()
     summary = result.as_dict()
-    if args.json:
-        print(json.dumps(summary))
-        return 0
-    print(
+    return _print_bench(
+        summary,
+        args.json,
         f"{result.env_id} {result.algo} ({result.optimizer}): H={result.horizon} "
         f"NP={result.population_size} "
         f"threads={result.threads}, {result.states} states x {result.generations} generations\n"
@@ -810,8 +809,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         f"  planner / raw MuJoCo      {summary['planner_vs_raw']:.3f}\n"
         f"  planner / Gymnasium loop  {summary['planner_vs_gym_loop']:.3f}\n"
         f"  raw / Gymnasium loop      {summary['raw_vs_gym_loop']:.3f}\n"
-        f"  planner time in simulation {summary['planner_time_in_simulation']:.1%}"
+        f"  planner time in simulation {summary['planner_time_in_simulation']:.1%}",
     )
+
+
+def _print_bench(summary: dict, as_json: bool, text: str) -> int:
+    """A bench's result: one JSON object with --json, else the lines for a person."""
+    print(json.dumps(summary) if as_json else text)
     return 0
 
 
@@ -830,18 +834,16 @@ def _bench_training(args: argparse.Namespace) -> int:
     )
     bar.close()
     summary = result.as_dict()
-    if args.json:
-        print(json.dumps(summary))
-        return 0
-    print(
+    return _print_bench(
+        summary,
+        args.json,
         f"{result.env_id} training ({args.training}), threads={result.threads}, "
         f"{result.cycles} cycles\n"
         f"  training       {result.training:10.0f} sim steps/s "
         f"({result.learn_share:.1%} of it learning)\n"
         f"  raw MuJoCo     {result.raw:10.0f} sim steps/s (the same states)\n"
-        f"  training / raw MuJoCo     {summary['training_vs_raw']:.3f}"
+        f"  training / raw MuJoCo     {summary['training_vs_raw']:.3f}",
     )
-    return 0
 
 
 # What `train --resume` may change; every other option must agree with the saved run.
