@@ -1,5 +1,6 @@
 """Grid files are parsed strictly; edited grids, second writers and stray files are refused."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -18,6 +19,7 @@ from prhea.experiment import (
     load_grid,
     run_experiment,
 )
+from prhea.grid import grid_from_json
 from prhea.locks import DirectoryLock, LockedError
 
 HEAD = "tasks = ['Hopper-v5']\nseeds = [0]\n"
@@ -68,6 +70,8 @@ def write(tmp_path, text, name="grid.toml"):
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { batch = 3 }\n", "unknown"),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'ppo'\nhorizon = 5\n", "a ppo algorithm has none"),
         (HEAD + RHEA + RHEA, "algo name listed twice: r"),
+        (HEAD + RHEA + "priority = 1.5\n", "priority must be an integer"),
+        (HEAD + RHEA + "priority = { 'Ant-v5' = 1 }\n", "not one of its tasks"),
     ],
 )
 def test_bad_grids_are_refused(tmp_path, content, needle):
@@ -114,6 +118,33 @@ def test_per_task_seeds_episodes_and_budgets_resolve_into_jobs(tmp_path):
     assert jobs["Hopper-v5/p/seed1"].budget == 1000
     assert jobs["Ant-v5/p/seed7"].budget == 50_000_000  # the paper's
     assert jobs["Hopper-v5/ppo/seed0"].budget == 1_000_000  # the paper's PPO2 column
+
+
+def test_jobs_start_by_priority_per_task_then_most_work_left(tmp_path):
+    path = write(
+        tmp_path,
+        "tasks = ['Hopper-v5', 'HalfCheetah-v5']\nseeds = [0, 1]\n"
+        "[[algos]]\nname = 'p'\nalgo = 'prhea'\npriority = { 'Hopper-v5' = 1 }\n"
+        "[[algos]]\nname = 'r'\nalgo = 'rhea'\npriority = -1\n",
+    )
+    jobs = jobs_of(load_grid(path))
+    left = {j.key: 100.0 if j.task == "HalfCheetah-v5" else 1.0 for j in jobs}
+    left["Hopper-v5/p/seed1"] = 2.0
+    order = [j.key for j in experiment.start_order(jobs, left)]
+    assert order == [
+        "Hopper-v5/p/seed1",  # priority 1, more work left than seed 0
+        "Hopper-v5/p/seed0",
+        "HalfCheetah-v5/p/seed0",  # priority 0 (the default): the largest first
+        "HalfCheetah-v5/p/seed1",
+        "HalfCheetah-v5/r/seed0",  # priority -1 last
+        "HalfCheetah-v5/r/seed1",
+        "Hopper-v5/r/seed0",
+        "Hopper-v5/r/seed1",
+    ]
+    # a grid.json written before per-task priorities (one integer) still loads
+    data = json.loads(json.dumps(dataclasses.asdict(load_grid(path))))
+    data["algos"][1]["priority"] = -1
+    assert [j.priority for j in jobs_of(grid_from_json(data))] == [1, 1, -1, -1, 0, 0, -1, -1]
 
 
 def test_an_edited_grid_is_refused_and_force_reruns_the_changed_jobs(tmp_path):

@@ -263,6 +263,12 @@ PROGRESS_EVERY_S = 10.0  # how often a running grid's progress is refreshed
 STOP_FILE = ".stop"  # written into the experiment directory when the grid is interrupted
 
 
+def start_order(pending: list[Job], left: dict[str, float]) -> list[Job]:
+    """The order in which `pending` jobs start: higher priority first, and among equals
+    the most work `left` first (job key -> work; grid order where it is unknown)."""
+    return sorted(pending, key=lambda j: (j.priority, left.get(j.key, 0.0)), reverse=True)
+
+
 def _ignore_stop_signals() -> None:
     """A pool worker's initializer: between jobs it ignores SIGINT and SIGTERM. A worker
     killed while it waits for a job would die holding the pool's queue lock, and the
@@ -358,13 +364,12 @@ def _run_experiment_locked(
             results[job.key] = json.loads(path.read_text())
         else:
             pending.append(job)
-    pending.sort(key=lambda j: j.algo.priority, reverse=True)
     try:
         time_left: TimeLeft | None = TimeLeft(jobs, out)
-        left_at_start = time_left.work()[1]
-        pending.sort(key=lambda j: (j.algo.priority, left_at_start[j.key]), reverse=True)
+        pending = start_order(pending, time_left.work()[1])
     except Exception:  # a job file it cannot read: the jobs say so themselves, in grid order
         time_left = None
+        pending = start_order(pending, {})
 
     def report(running: int, slots: int) -> None:
         if progress is None:

@@ -14,7 +14,9 @@ and optionally:
   for p-RHEA's training too;
 - `train`: a table of p-RHEA's training settings (`TrainConfig` fields). p-RHEA trains
   with the paper's H = 20, NG = 5 unless `train` sets them, whatever H and NG it plays with;
-- `priority`: jobs of a higher priority start first (default 0; then the most work first).
+- `priority`: jobs of a higher priority start first (default 0; then the most work first),
+  one value or a table per task, e.g. `priority = { "Hopper-v5" = 1 }` to have a cheap
+  task's trainings done before an expensive one's.
 
 A grid's `env_kwargs` table gives a task's `gymnasium.make` keyword arguments, e.g.
 `env_kwargs = { "Hopper-v5" = { xml_file = "my_hopper.xml" } }`.
@@ -85,9 +87,10 @@ class Algo:
     """PlannerConfig fields for play, beyond horizon and generations."""
     train: dict[str, Any] = field(default_factory=dict)
     """p-RHEA training settings (TrainConfig fields)."""
-    priority: int = 0
-    """Jobs of a higher priority start first; among equals, the most work left first.
-    It orders the work only, so it is not part of a job's settings."""
+    priority: PerTask = field(default_factory=dict)
+    """Start priority per task id ("*": every task; default 0): jobs of a higher priority
+    start first, and among equals the most work left first. It orders the work only, so it
+    is not part of a job's settings."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +119,10 @@ class Job:
     @property
     def key(self) -> str:
         return f"{self.task}/{self.algo.name}/seed{self.seed}"
+
+    @property
+    def priority(self) -> int:
+        return int(_for_task(self.algo.priority, self.task) or 0)
 
     @property
     def budget(self) -> int:
@@ -155,12 +162,23 @@ class Job:
 def grid_from_json(data: dict[str, Any]) -> Grid:
     """The `Grid` that `dataclasses.asdict` wrote (an experiment's `grid.json`)."""
     algos = tuple(
-        Algo(**{**a, "tasks": tuple(a["tasks"]) if a.get("tasks") is not None else None})
+        Algo(
+            **{
+                **a,
+                "tasks": tuple(a["tasks"]) if a.get("tasks") is not None else None,
+                # (files from before per-task priorities hold one integer)
+                "priority": _per_task_json(a.get("priority", {})),
+            }
+        )
         for a in data["algos"]
     )
     return Grid(
         **{**data, "tasks": tuple(data["tasks"]), "seeds": tuple(data["seeds"]), "algos": algos}
     )
+
+
+def _per_task_json(value: Any) -> PerTask:
+    return value if isinstance(value, dict) else {ALL_TASKS: value}
 
 
 def _for_task(values: PerTask, task: str) -> Any:
@@ -345,7 +363,7 @@ def _load_algo(path: Path, index: int, raw: Any, grid_tasks: tuple[str, ...]) ->
         max_steps=r.per_task("max_steps", own_tasks, lambda k, v: r.check_int(k, v, 1)),
         planner=r.table_of("planner"),
         train=r.table_of("train"),
-        priority=r.integer("priority", 0, -1000, 1000),
+        priority=r.per_task("priority", own_tasks, lambda k, v: r.check_int(k, v, -1000, 1000)),
     )
     _check_settings(r, algo, own_tasks[0])
     return algo
