@@ -125,6 +125,19 @@ def test_ray_gives_the_same_results_as_the_local_pool(tmp_path):
         assert [e["return"] for e in ray["episodes"]] == [e["return"] for e in local["episodes"]]
 
 
+def test_a_local_ray_runs_its_tasks_at_the_users_priority():
+    ray = pytest.importorskip("ray")
+    from prhea.experiment import _init_ray
+
+    _init_ray(ray, "local")
+    try:
+        # (a lambda travels by value: the workers cannot import this test module)
+        niceness = ray.remote(lambda: os.nice(0))
+        assert ray.get(niceness.remote(), timeout=300) == os.nice(0)
+    finally:
+        ray.shutdown()
+
+
 def test_an_interrupted_job_replays_only_its_unfinished_episodes(tmp_path, monkeypatch):
     from prhea import evaluate
     from prhea.experiment import Algo, Job, run_job

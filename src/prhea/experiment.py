@@ -449,6 +449,22 @@ def _sigterm_interrupts() -> Iterator[None]:
         yield
 
 
+def _init_ray(ray: Any, address: str) -> None:
+    """Connect to the Ray cluster at `address`, or start one here ("local") of this
+    machine's cores, whose workers run at the user's own priority (Ray's default is nice
+    15, and beside any other busy process a grid's Ray workers would crawl: seen here, a
+    4-job grid that takes a minute did not finish in 10 with 6 processes beside it)."""
+    if address == "local":
+        ray.init(
+            num_cpus=default_threads(),
+            include_dashboard=False,
+            log_to_driver=False,
+            _system_config={"worker_niceness": 0},
+        )
+    else:
+        ray.init(address=address, log_to_driver=False)
+
+
 def _run_on_ray(
     jobs: list[Job], out: Path, threads: int, address: str, report: Callable[[int, int], None]
 ):
@@ -458,10 +474,7 @@ def _run_on_ray(
         import ray
     except ImportError:
         raise ExperimentError("--ray needs Ray: pip install 'prhea[ray]'") from None
-    if address == "local":
-        ray.init(num_cpus=default_threads(), include_dashboard=False, log_to_driver=False)
-    else:
-        ray.init(address=address, log_to_driver=False)
+    _init_ray(ray, address)
     try:
         task = ray.remote(num_cpus=threads)(_run_job_portable)
         refs = {}
