@@ -1,9 +1,11 @@
 """`prhea train --resume RUN_DIR` continues the saved run; options that would change it fail."""
 
+import io
 import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 
@@ -55,6 +57,25 @@ def test_a_budget_below_the_steps_done_is_refused(run_dir):
     result = run_cli("train", "--resume", str(run_dir), "--budget", "10", "--no-progress")
     assert result.returncode == 2
     assert "--budget 10 is below the" in result.stderr and "simulator steps" in result.stderr
+
+
+def test_a_finished_run_given_its_own_budget_has_nothing_left_to_do(tmp_path):
+    # a run stops at the end of the cycle that reaches its budget, a little past it (the
+    # grid resumes a finished training with the job's budget before it plays)
+    out = tmp_path / "run"
+    made = run_cli(
+        "train", "InvertedPendulum-v5", "--budget", "3000", "--replay-start", "100",
+        "--out", str(out), "--no-progress",
+    )  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    before = (out / "checkpoint.npz").read_bytes()
+    result = run_cli("train", "--resume", str(out), "--budget", "3000", "--no-progress")
+    assert result.returncode == 0, result.stderr
+    with np.load(out / "checkpoint.npz") as a, np.load(io.BytesIO(before)) as b:
+        steps = [json.loads(f["header"].tobytes())["counters"]["sim_steps"] for f in (a, b)]
+        assert steps[0] == steps[1] > 3000  # past its budget, and it trained no further
+        params = [k for k in a.files if k.startswith("params/")]
+        assert params and all(np.array_equal(a[k], b[k]) for k in params)
 
 
 def test_help_lists_what_a_resume_may_change():

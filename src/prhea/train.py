@@ -306,9 +306,10 @@ class Trainer:
             raise checkpoint.CheckpointError(
                 f"{run_dir} has no readable config.json ({exc})"
             ) from None
-        if budget is not None:
-            saved["budget"] = budget
         try:
+            ran_with = TrainConfig(**saved).total_budget
+            if budget is not None:
+                saved = {**saved, "budget": budget}
             config = TrainConfig(**saved)
         except (TypeError, ValueError) as exc:
             raise checkpoint.CheckpointError(f"{run_dir}/config.json is invalid ({exc})") from None
@@ -328,8 +329,11 @@ class Trainer:
         except BaseException:
             trainer.close()
             raise
-        if budget is not None and trainer.config.total_budget < trainer.counters.sim_steps:
-            done = trainer.counters.sim_steps
+        # A run stops at the end of the first cycle that reaches its budget, a little past
+        # it; given its own budget (or any up to where it stopped) it has nothing left to do.
+        # A smaller one cannot be undone.
+        done = trainer.counters.sim_steps
+        if budget is not None and trainer.config.total_budget < min(done, ran_with):
             trainer.close()
             raise checkpoint.CheckpointError(
                 f"--budget {budget} is below the {done} simulator steps {run_dir} has done"
