@@ -138,6 +138,43 @@ def test_a_local_ray_runs_its_tasks_at_the_users_priority():
         ray.shutdown()
 
 
+@pytest.mark.parametrize("ray_address", [None, "local"])
+def test_a_failing_job_does_not_stop_the_others(tmp_path, ray_address):
+    if ray_address is not None:
+        pytest.importorskip("ray")
+    from prhea.experiment import ExperimentError, load_grid, run_experiment
+
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        "tasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 1\nmax_steps = 2\n"
+        "[[algos]]\nname = 'p'\nalgo = 'prhea'\npriority = 1\n"
+        "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 3\ngenerations = 1\n"
+    )
+    out = tmp_path / "out"
+    broken = out / "Hopper-v5/p/seed0/train"
+    broken.mkdir(parents=True)
+    (broken / "checkpoint.npz").write_bytes(b"not a checkpoint")  # the p-RHEA job fails first
+    with pytest.raises(ExperimentError) as failed:
+        run_experiment(load_grid(grid), out, workers=1, ray_address=ray_address)
+    message = str(failed.value)
+    assert message.startswith("1 of 2 jobs failed, the others finished (Hopper-v5/p/seed0: ")
+    assert "CheckpointError" in message and "\n" not in message
+    assert (out / "Hopper-v5/r/seed0/results.json").exists()  # played after the failure
+
+
+def test_an_unreadable_job_file_is_one_error_before_any_work(tmp_path):
+    from prhea.experiment import ExperimentError, load_grid, run_experiment
+
+    grid = tmp_path / "grid.toml"
+    grid.write_text("tasks = ['Hopper-v5']\nseeds = [0]\n[[algos]]\nname = 'p'\nalgo = 'prhea'\n")
+    train = tmp_path / "out/Hopper-v5/p/seed0/train"
+    train.mkdir(parents=True)
+    for text, needle in (("{}", "holds no training config"), ("{", "is unreadable")):
+        (train / "config.json").write_text(text)
+        with pytest.raises(ExperimentError, match=needle):
+            run_experiment(load_grid(grid), tmp_path / "out", workers=1)
+
+
 def test_an_interrupted_job_replays_only_its_unfinished_episodes(tmp_path, monkeypatch):
     from prhea import evaluate
     from prhea.experiment import Algo, Job, run_job

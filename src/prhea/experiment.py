@@ -26,6 +26,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -129,24 +130,37 @@ def _saved_settings(folder: Path) -> tuple[dict[str, Any], bool]:
     `train/config.json` record (only the keys they hold can be checked)."""
     path = folder / JOB_FILE
     if path.exists():
-        return json.loads(path.read_text()), True
+        return _read_json(path, dict), True
     saved: dict[str, Any] = {}
     results = folder / "results.json"
     if results.exists():
-        data = json.loads(results.read_text())
+        data = _read_json(results, dict)
         for key in ("kind", "horizon", "generations", "max_steps", "seed"):
             if key in data:
                 saved[key] = data[key]
         saved["episodes"] = len(data.get("episodes", []))
     config_path = folder / "train" / "config.json"
     if config_path.exists():
-        config = json.loads(config_path.read_text())["config"]
+        config = _read_json(config_path, dict).get("config")
+        if not isinstance(config, dict):
+            raise ExperimentError(f"{config_path} holds no training config; delete {folder}")
         saved["seed"] = config.get("seed")
         budget = saved_budget(folder)
         if budget is not None:
             saved["budget"] = budget
         saved["env_kwargs"] = config.get("env_kwargs", {})
     return saved, False
+
+
+def _read_json(path: Path, kind: type) -> Any:
+    """A job file's JSON, which must be a `kind`; anything else is an ExperimentError."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ExperimentError(f"{path} is unreadable ({exc}); delete {path.parent}") from None
+    if not isinstance(data, kind):
+        raise ExperimentError(f"{path} is not a JSON {kind.__name__}; delete {path.parent}")
+    return data
 
 
 def _open_jobs(jobs: list[Job], out: Path, force: bool) -> None:
@@ -335,7 +349,9 @@ def run_experiment(
 
     With `ray_address` ("local" for a Ray started here), the jobs are Ray tasks of
     `threads` CPUs each. The unfinished jobs start in order of their estimated work left,
-    the largest first, so that the grid does not end with one long job running alone.
+    the largest first, so that the grid does not end with one long job running alone
+    (`start_order`). A job that fails does not stop the others: once they are done, an
+    `ExperimentError` names every failed job with its error.
     `progress(done, running, total, seconds_left)` is called as jobs start and finish, and
     every `PROGRESS_EVERY_S` between (`TimeLeft` estimates the time left)."""
     with locked(out, "experiment directory"):
@@ -379,13 +395,22 @@ def _run_experiment_locked(
             seconds = time_left.seconds(slots) if time_left is not None else math.nan
         progress(len(results), running, len(jobs), seconds)
 
+    failed: dict[str, str] = {}
+
+    def finished(job: Job, outcome: dict[str, Any] | BaseException) -> None:
+        # a job's error is reported when the others are done: it does not stop them
+        if isinstance(outcome, BaseException):
+            failed[job.key] = " ".join(f"{type(outcome).__name__}: {outcome}".split())
+        else:
+            results[job.key] = outcome
+
     report(0, workers)
     if ray_address is not None:
         with _sigterm_interrupts():  # so that a SIGTERM still shuts Ray down
-            for job, result in _run_on_ray(pending, out, threads, ray_address, report):
-                results[job.key] = result
+            for job, outcome in _run_on_ray(pending, out, threads, ray_address, report):
+                finished(job, outcome)
         report(0, workers)
-        return [results[job.key] for job in jobs]
+        return _all_results(jobs, results, failed)
     # spawn, not fork: the parent may hold MuJoCo or JAX threads
     context = multiprocessing.get_context("spawn")
     stop_file = out / STOP_FILE
@@ -409,13 +434,35 @@ def _run_experiment_locked(
                         remaining, timeout=PROGRESS_EVERY_S, return_when=FIRST_COMPLETED
                     )
                     for future in done:
-                        results[futures[future].key] = future.result()
+                        finished(futures[future], _outcome(future))
             except BaseException:
                 _stop_pool(pool, stop_file)
                 raise
     finally:
         stop_file.unlink(missing_ok=True)
     report(0, workers)
+    return _all_results(jobs, results, failed)
+
+
+def _outcome(future: Any) -> dict[str, Any] | BaseException:
+    """A finished job's results, or the error it stopped with. An interruption, and a pool
+    whose worker died, stop the grid."""
+    try:
+        return future.result()
+    except (JobInterruptedError, BrokenProcessPool):
+        raise
+    except Exception as exc:
+        return exc
+
+
+def _all_results(
+    jobs: list[Job], results: dict[str, dict[str, Any]], failed: dict[str, str]
+) -> list[dict[str, Any]]:
+    if failed:
+        listed = "; ".join(f"{key}: {message}" for key, message in sorted(failed.items()))
+        raise ExperimentError(
+            f"{len(failed)} of {len(jobs)} jobs failed, the others finished ({listed})"
+        )
     return [results[job.key] for job in jobs]
 
 
@@ -468,7 +515,8 @@ def _init_ray(ray: Any, address: str) -> None:
 def _run_on_ray(
     jobs: list[Job], out: Path, threads: int, address: str, report: Callable[[int, int], None]
 ):
-    """Yield (job, result) as Ray tasks finish; each task's files are written under `out`.
+    """Yield (job, result), or (job, the error it stopped with), as Ray tasks finish; each
+    finished task's files are written under `out`.
     A Ray task's files come back only when it finishes, so the work left counts whole jobs."""
     try:
         import ray
@@ -494,7 +542,14 @@ def _run_on_ray(
                 if not done:
                     continue
                 job = refs[done[0]]
-                result, files = ray.get(done[0])
+                try:
+                    result, files = ray.get(done[0])
+                except ray.exceptions.RayTaskError as exc:
+                    cause = getattr(exc, "cause", None)
+                    if isinstance(cause, JobInterruptedError | KeyboardInterrupt):
+                        raise
+                    yield job, cause if isinstance(cause, BaseException) else exc
+                    continue
                 _write_tree(out / job.key, files)
                 yield job, result
         except BaseException:  # on a cluster, tasks outlive the driver unless cancelled
