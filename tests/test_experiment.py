@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 EXAMPLES = Path(__file__).parents[1] / "examples"
@@ -67,6 +68,16 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
         for algo in ("rhea-h20", "prhea-h20"):
             frames = iio.imread(out / "videos" / f"Hopper-v5-{algo}.mp4")
             assert frames.shape[0] == 16  # the reset frame and 15 steps
+        # a rerun keeps the videos of unchanged trajectories and renders the others again
+        made = {p: p.stat().st_mtime_ns for p in (out / "videos").glob("*.mp4")}
+        first = out / "Hopper-v5/rhea-h20/seed0/episodes/episode0.npz"
+        with np.load(first) as f:
+            arrays = dict(f)
+        np.savez(first, **{**arrays, "seed": arrays["seed"] + 1})  # another trajectory
+        assert run_cli("report", str(out)).returncode == 0
+        assert sorted((out / "videos").glob("*.mp4")) == sorted(made)
+        kept = {p for p in made if p.stat().st_mtime_ns == made[p]}
+        assert kept == {out / "videos/Hopper-v5-prhea-h20.mp4"}
 
 
 @pytest.mark.parametrize(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import sys
@@ -564,26 +565,41 @@ def reward_trace(experiment: Path, results: list[dict], task: str, out: Path) ->
     return True
 
 
+VIDEO_SOURCES = "sources.json"  # in the videos folder: each video's trajectory hash and size
+
+
 def videos(
     experiment: Path, results: list[dict], out: Path, size: tuple[int, int] = (320, 240)
 ) -> list[Path]:
     """One MP4 per task and algorithm in `out`: its first evaluation episode, replayed from
-    the saved actions (exact, so no planning) and rendered offscreen."""
+    the saved actions (exact, so no planning) and rendered offscreen. A video already
+    made from the same trajectory at the same size is kept (`VIDEO_SOURCES` records each
+    one's source), so that a rerun renders only the new ones."""
     import gymnasium as gym
 
     from prhea.play import VideoRecorder
 
+    sources_path = out / VIDEO_SOURCES
+    try:
+        sources = json.loads(sources_path.read_text())
+    except (OSError, ValueError):
+        sources = {}
     written, seen = [], set()
     for r in results:
         path = _first_episode(experiment, r)
         if (r["task"], r["algo"]) in seen or not path.exists():
             continue
         seen.add((r["task"], r["algo"]))
+        target = out / f"{r['task']}-{r['algo']}.mp4"
+        source = f"{hashlib.sha256(path.read_bytes()).hexdigest()} {size[0]}x{size[1]}"
+        if target.exists() and sources.get(target.name) == source:
+            written.append(target)
+            continue
+        sources.pop(target.name, None)
         with np.load(path, allow_pickle=False) as f:
             actions, seed = f["actions"], int(f["seed"])
         env = gym.make(r["task"], render_mode="rgb_array", width=size[0], height=size[1])
         env.reset(seed=seed)
-        target = out / f"{r['task']}-{r['algo']}.mp4"
         recorder = VideoRecorder(env, target)
         ok = False
         try:
@@ -596,6 +612,8 @@ def videos(
             recorder.close(keep=ok)
             env.close()
         written.append(target)
+        sources[target.name] = source
+        atomic_write_bytes(sources_path, json.dumps(sources, indent=1, sort_keys=True).encode())
     return written
 
 
