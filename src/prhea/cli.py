@@ -409,19 +409,21 @@ def build_parser() -> argparse.ArgumentParser:
     experiment = sub.add_parser(
         "experiment",
         help="run a grid of tasks x algorithms x seeds (train and play)",
-        description="Run every job of a grid file (see examples/): p-RHEA jobs train, then "
-        "every job plays its evaluation episodes. Finished jobs are skipped on a rerun and "
-        "interrupted trainings resume; an interrupted job replays only its unfinished "
-        "evaluation episodes. Jobs run in a local process pool, by priority and then the "
-        "largest first; the cores are split between the concurrent jobs. A job that fails "
-        "does not stop the others: the grid ends with an error naming it. The progress bar shows jobs done and "
-        "running and an estimated time left. Ctrl-C or SIGTERM stops the grid: running "
-        "trainings checkpoint, and a rerun goes on from there. Each job directory remembers "
-        "its settings (job.json): a rerun of an edited grid refuses the jobs whose settings "
-        "changed, unless --force; a job given more episodes plays the missing ones, and a "
-        "p-RHEA job given another training budget (no less than it has trained) trains on "
-        "to it and plays again. One "
-        "prhea experiment at a time may write an experiment directory.",
+        description=(
+            "Run every job of a grid file (see examples/): p-RHEA jobs train, then every job "
+            "plays its evaluation episodes. Finished jobs are skipped on a rerun and interrupted "
+            "trainings resume; an interrupted job replays only its unfinished evaluation "
+            "episodes. Jobs run in a local process pool, by priority and then the largest first; "
+            "the cores are split between the concurrent jobs. A job that fails does not stop the "
+            "others: the grid ends with an error naming it. The progress bar shows jobs done and "
+            "running and an estimated time left. Ctrl-C or SIGTERM stops the grid: running "
+            "trainings checkpoint, and a rerun goes on from there. Each job directory remembers "
+            "its settings (job.json): a rerun of an edited grid refuses the jobs whose settings "
+            "changed, unless --force; a job given more episodes plays the missing ones, and a "
+            "p-RHEA job given another training budget (no less than it has trained) trains on to "
+            "it and plays again. One prhea experiment at a time may write an experiment "
+            "directory."
+        ),
     )
     experiment.add_argument("grid", type=Path, help="grid file (TOML), e.g. examples/small.toml")
     experiment.add_argument(
