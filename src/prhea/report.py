@@ -584,6 +584,8 @@ def videos(
         sources = json.loads(sources_path.read_text())
     except (OSError, ValueError):
         sources = {}
+    if not isinstance(sources, dict):
+        sources = {}
     written, seen = [], set()
     for r in results:
         path = _first_episode(experiment, r)
