@@ -136,5 +136,5 @@ def test_pretrained_priors_ship_with_the_package():
     episode = json.loads(result.stdout)["episodes"][0]
     assert episode["length"] == 30  # a trained hopper does not fall in its first 30 steps
     assert episode["return"] > 30  # more than the healthy reward alone: it moves forward
-    missing = run_cli("play", "Ant-v5", "--algo", "prhea", "--checkpoint", "pretrained")
-    assert missing.returncode == 2 and "shipped: Hopper-v5" in missing.stderr
+    missing = run_cli("play", "HalfCheetah-v5", "--algo", "prhea", "--checkpoint", "pretrained")
+    assert missing.returncode == 2 and "shipped: Ant-v5, Hopper-v5" in missing.stderr
