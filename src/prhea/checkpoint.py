@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from prhea.files import atomic_write_bytes
-from prhea.nets import param_shapes
+from prhea.mlp import param_shapes  # numpy only: reading a checkpoint needs no JAX
 
 FORMAT = "prhea-checkpoint"
 VERSION = 1

@@ -15,6 +15,23 @@ import numpy as np
 
 Layers = tuple[tuple[np.ndarray, np.ndarray], ...]
 
+HIDDEN = 128  # units in each of the two hidden layers of both networks
+LEAK = 0.2  # the leaky ReLU's negative slope
+
+
+def param_shapes(obs_dim: int, action_dim: int) -> dict[str, tuple[int, ...]]:
+    """Every parameter's name and shape: the checkpoint format's `params/...` arrays."""
+    shapes: dict[str, tuple[int, ...]] = {}
+    for net, out in (("policy", action_dim), ("value", 1)):
+        shapes[f"{net}/w1"] = (obs_dim, HIDDEN)
+        shapes[f"{net}/b1"] = (HIDDEN,)
+        shapes[f"{net}/w2"] = (HIDDEN, HIDDEN)
+        shapes[f"{net}/b2"] = (HIDDEN,)
+        shapes[f"{net}/w3"] = (HIDDEN, out)
+        shapes[f"{net}/b3"] = (out,)
+    shapes["policy/log_std"] = (action_dim,)
+    return shapes
+
 
 @dataclass(frozen=True)
 class GaussianMLPPolicy:

@@ -27,12 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from prhea.mlp import mlp_forward
+from prhea.mlp import HIDDEN, LEAK, mlp_forward, param_shapes  # noqa: F401 (HIDDEN: re-exported)
 
 Params = dict[str, jax.Array]
 
-HIDDEN = 128
-LEAK = 0.2
 LOG_2PI = math.log(2 * math.pi)
 
 
@@ -52,20 +50,6 @@ class LearnConfig:
     """Minibatch size."""
     updates_per_cycle: int = 50
     """Training times per cycle NT."""
-
-
-def param_shapes(obs_dim: int, action_dim: int) -> dict[str, tuple[int, ...]]:
-    """Every parameter's name and shape: the checkpoint format's `params/...` arrays."""
-    shapes: dict[str, tuple[int, ...]] = {}
-    for net, out in (("policy", action_dim), ("value", 1)):
-        shapes[f"{net}/w1"] = (obs_dim, HIDDEN)
-        shapes[f"{net}/b1"] = (HIDDEN,)
-        shapes[f"{net}/w2"] = (HIDDEN, HIDDEN)
-        shapes[f"{net}/b2"] = (HIDDEN,)
-        shapes[f"{net}/w3"] = (HIDDEN, out)
-        shapes[f"{net}/b3"] = (out,)
-    shapes["policy/log_std"] = (action_dim,)
-    return shapes
 
 
 def init_params(key: jax.Array, obs_dim: int, action_dim: int) -> Params:
