@@ -52,6 +52,18 @@ def test_play_help_states_the_max_steps_default():
     assert re.match(r"--max-steps MAX_STEPS [^-]*\(default: [^)]*1000", option), option[:200]
 
 
+def test_the_cli_prints_a_repeated_mujoco_warning_once():
+    # Gymnasium's HalfCheetah XML warns (settotalmass) at every load
+    script = (
+        "import gymnasium; from prhea import cli; cli._quiet_mujoco_warnings()\n"
+        "for _ in range(3): gymnasium.make('HalfCheetah-v5').close()\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.startswith("MuJoCo: ")]
+    assert len(lines) == 1 and "settotalmass" in lines[0], result.stderr
+
+
 def test_the_python_api_leaves_no_mujoco_log(tmp_path):
     script = """
 import numpy as np

@@ -981,10 +981,20 @@ def _what_was_kept(args: argparse.Namespace) -> str:
 
 
 def _quiet_mujoco_warnings() -> None:
-    """MuJoCo prints model-compiler warnings on stdout; send them to stderr instead."""
+    """MuJoCo prints model-compiler warnings on stdout; send them to stderr instead, each
+    distinct message once per process (Gymnasium's HalfCheetah XML warns at every load, and
+    a command loads a task's model several times)."""
     import mujoco
 
-    mujoco.set_mju_user_warning(lambda message: print(f"MuJoCo: {message}", file=sys.stderr))
+    seen: set[str] = set()
+
+    def warn(message: str) -> None:
+        message = message.strip()
+        if message not in seen:
+            seen.add(message)
+            print(f"MuJoCo: {message}", file=sys.stderr)
+
+    mujoco.set_mju_user_warning(warn)
 
 
 if __name__ == "__main__":
