@@ -64,6 +64,16 @@ def test_the_cli_prints_a_repeated_mujoco_warning_once():
     assert len(lines) == 1 and "settotalmass" in lines[0], result.stderr
 
 
+def test_play_help_names_every_shipped_prior():
+    result = subprocess.run(
+        [sys.executable, "-m", "prhea.cli", "play", "--help"], capture_output=True, text=True
+    )
+    text = " ".join(result.stdout.split())
+    shipped = sorted(p.stem for p in (ROOT / "src/prhea/pretrained").glob("*.npz"))
+    assert len(shipped) >= 6
+    assert all(task in text for task in shipped), (shipped, text)
+
+
 def test_the_python_api_leaves_no_mujoco_log(tmp_path):
     script = """
 import numpy as np

@@ -148,12 +148,19 @@ def save_weights(
 PRETRAINED = "pretrained"
 
 
+PRETRAINED_DIR = Path(__file__).parent / "pretrained"
+
+
+def pretrained_tasks() -> list[str]:
+    """The task ids that a prior ships for, sorted."""
+    return sorted(p.stem for p in PRETRAINED_DIR.glob("*.npz"))
+
+
 def pretrained_path(env_id: str) -> Path:
     """The weights shipped in the package for `env_id` (`--checkpoint pretrained`)."""
-    folder = Path(__file__).parent / "pretrained"
-    path = folder / f"{env_id}.npz"
+    path = PRETRAINED_DIR / f"{env_id}.npz"
     if not path.exists():
-        shipped = ", ".join(sorted(p.stem for p in folder.glob("*.npz"))) or "none"
+        shipped = ", ".join(pretrained_tasks()) or "none"
         raise CheckpointError(f"no pretrained prior for {env_id}; shipped: {shipped}")
     return path
 

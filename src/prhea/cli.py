@@ -18,6 +18,7 @@ import numpy as np
 # Offscreen rendering (videos) needs a GL backend chosen before MuJoCo loads one.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from prhea.checkpoint import pretrained_tasks  # noqa: E402
 from prhea.config import (  # noqa: E402
     LEARNERS,
     LearnerUnavailableError,
@@ -277,8 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATH",
         default=None,
         help="for --algo prhea: a training run directory, a checkpoint .npz file, or "
-        "'pretrained' for the weights shipped with prhea (Hopper-v5, InvertedPendulum-v5, "
-        "InvertedDoublePendulum-v5, Swimmer-v5)",
+        f"'pretrained' for the weights shipped with prhea ({', '.join(pretrained_tasks())})",
     )
     play.add_argument("--episodes", type=_at_least(1), default=1, help="number of episodes to play")
     play.add_argument(
