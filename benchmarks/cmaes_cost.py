@@ -8,6 +8,7 @@ H = 20) and D = 340 (Humanoid, H = 20); both timed in the same process, interlea
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import numpy as np
@@ -27,6 +28,8 @@ def cycle(cls, dim: int, rng: np.random.Generator) -> float:
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.parse_args()  # no options: D = 60 and 340, 10 timed cycles of 20 generations each
     threadpool_limits(1, user_api="blas")  # as the planner runs them
     rng = np.random.default_rng(0)
     for dim in (60, 340):

@@ -22,7 +22,6 @@ import time
 from pathlib import Path
 
 from prhea import checkpoint
-from prhea.train import PROGRESS_COLUMNS
 
 
 def counters(run: Path) -> dict:
@@ -32,11 +31,24 @@ def counters(run: Path) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="InvertedDoublePendulum-v5")
-    parser.add_argument("--budget", type=int, default=600_000)
-    parser.add_argument("--checkpoint-every", type=int, default=50)
-    parser.add_argument("--kill-after", type=float, default=40.0, help="seconds of training")
+    parser.add_argument("--env", default="InvertedDoublePendulum-v5", help="task to train")
+    parser.add_argument("--budget", type=int, default=600_000, help="simulator steps of the run")
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=50,
+        metavar="CYCLES",
+        help="the run's checkpoint interval (`prhea train --checkpoint-every`)",
+    )
+    parser.add_argument(
+        "--kill-after",
+        type=float,
+        default=40.0,
+        help="seconds of training after the first checkpoint before the kill -9",
+    )
     args = parser.parse_args()
+    from prhea.train import PROGRESS_COLUMNS  # imports JAX: after parsing, not for --help
+
     run = Path(tempfile.mkdtemp()) / "run"
     command = [sys.executable, "-m", "prhea.cli", "train", args.env, "--budget", str(args.budget)]
     command += ["--checkpoint-every", str(args.checkpoint_every), "--no-progress"]

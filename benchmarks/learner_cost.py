@@ -12,19 +12,26 @@ from __future__ import annotations
 import argparse
 import time
 
-import jax
 import numpy as np
-
-from prhea import kernel as native_library
-from prhea.learner import JaxLearner, NativeLearner
-from prhea.nets import LearnConfig, init_params
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--shapes", nargs="+", default=["11x3", "376x17"])
-    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument(
+        "--shapes",
+        nargs="+",
+        default=["11x3", "376x17"],
+        metavar="OBSxACTION",
+        help="network shapes to time, each as obs_dim x action_dim",
+    )
+    parser.add_argument("--repeats", type=int, default=30, help="timed cycles per learner")
     args = parser.parse_args()
+    import jax  # imported after parsing: not for --help
+
+    from prhea import kernel as native_library
+    from prhea.learner import JaxLearner, NativeLearner
+    from prhea.nets import LearnConfig, init_params
+
     kernel = native_library.load()
     if kernel is None:
         raise SystemExit("learner_cost: the native kernel is not built")

@@ -55,9 +55,11 @@ def generation_cost(name: str, population: int, dim: int, cycles: int = 10) -> f
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--states", type=int, default=10, help="episode states per bench run")
-    parser.add_argument("--tasks", nargs="+", default=["Hopper-v5", "Humanoid-v5"])
+    parser.add_argument(
+        "--tasks", nargs="+", default=["Hopper-v5", "Humanoid-v5"], help="env ids to bench"
+    )
     parser.add_argument(
         "--variants",
         nargs="*",

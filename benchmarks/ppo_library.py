@@ -1,6 +1,8 @@
 """Which PPO library serves prhea's PPO2 column better: Stable-Baselines3 (PyTorch) or SBX
 (its JAX port). Trains PPO with RL Baselines3 Zoo's published Hopper hyperparameters for
-`--steps` env steps on one core and prints env steps per second.
+`--steps` env steps on one core and prints env steps per second. Training runs whole rollouts
+of 512 env steps, so the steps timed (and reported) are `--steps` rounded up to a multiple of
+512.
 
 Run once per library, each in a venv that has it:
     python benchmarks/ppo_library.py --lib sb3 --steps 20000
@@ -21,10 +23,20 @@ os.environ.setdefault(
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--lib", choices=("sb3", "sbx"), required=True)
-    parser.add_argument("--steps", type=int, default=20_000)
-    parser.add_argument("--env", default="Hopper-v5")
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--lib",
+        choices=("sb3", "sbx"),
+        required=True,
+        help="sb3: Stable-Baselines3 (PyTorch); sbx: SBX (JAX)",
+    )
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=20_000,
+        help="env steps to time after a warm-up (rounded up to whole rollouts of 512)",
+    )
+    parser.add_argument("--env", default="Hopper-v5", help="Gymnasium env id")
     args = parser.parse_args()
     import gymnasium as gym
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
@@ -67,18 +79,20 @@ def main() -> None:
         **device,
     )
     model.learn(1024)  # warm-up: first-call compilation (SBX's jit) and allocations
+    done = model.num_timesteps
     started, cpu = time.perf_counter(), time.process_time()
     model.learn(args.steps, reset_num_timesteps=False)
     wall, cpu = time.perf_counter() - started, time.process_time() - cpu
+    steps = model.num_timesteps - done  # whole rollouts: args.steps rounded up to n_steps
     print(
         json.dumps(
             {
                 "lib": args.lib,
                 "env": args.env,
-                "steps": args.steps,
+                "steps": steps,
                 "wall_s": round(wall, 2),
                 "cpu_s": round(cpu, 2),
-                "steps_per_s": round(args.steps / wall, 1),
+                "steps_per_s": round(steps / wall, 1),
             }
         )
     )

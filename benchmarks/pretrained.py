@@ -26,9 +26,13 @@ PRETRAINED = Path(__file__).parents[1] / "src" / "prhea" / "pretrained"
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="a training run directory")
-    parser.add_argument("--episodes", type=int, default=5)
-    parser.add_argument("--seed", type=int, default=100)
-    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--episodes", type=int, default=5, help="real episodes to play")
+    parser.add_argument(
+        "--seed", type=int, default=100, help="seed of the first episode (the others count up)"
+    )
+    parser.add_argument(
+        "--threads", type=int, default=None, help="prhea play's threads (default: all cores)"
+    )
     parser.add_argument("--ship", action="store_true", help="write src/prhea/pretrained/ENV.npz")
     parser.add_argument(
         "--played",

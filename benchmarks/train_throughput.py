@@ -45,13 +45,21 @@ def bench(env: str, threads: int, *extra: str) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="Hopper-v5")
-    parser.add_argument("--budget", type=int, default=2_000_000)
-    parser.add_argument("--learners", nargs="+", default=["native", "jax"])
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--env", default="Hopper-v5", help="task to train and bench")
+    parser.add_argument("--budget", type=int, default=2_000_000, help="simulator steps per run")
+    parser.add_argument(
+        "--learners",
+        nargs="+",
+        default=["native", "jax"],
+        help="one run per learner (`prhea train --learner`); the first one's networks play "
+        "the bench episode",
+    )
+    parser.add_argument("--threads", type=int, default=2, help="threads of training and bench")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every run")
     parser.add_argument("--keep", type=Path, default=None, help="keep the runs in this folder")
-    parser.add_argument("--section", default="TRAIN_THROUGHPUT")
+    parser.add_argument(
+        "--section", default="TRAIN_THROUGHPUT", help="section of docs/benchmarks.md to write"
+    )
     args = parser.parse_args()
     folder = args.keep or Path(tempfile.mkdtemp())
     runs = {}

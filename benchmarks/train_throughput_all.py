@@ -26,9 +26,9 @@ TASKS = ["Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "InvertedPendul
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--budget", type=int, default=2_000_000)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--envs", nargs="+", default=TASKS)
+    parser.add_argument("--budget", type=int, default=2_000_000, help="simulator steps per run")
+    parser.add_argument("--threads", type=int, default=2, help="threads of training and bench")
+    parser.add_argument("--envs", nargs="+", default=TASKS, help="tasks (default: the paper's 8)")
     args = parser.parse_args()
     folder = Path(tempfile.mkdtemp())
     lines = [

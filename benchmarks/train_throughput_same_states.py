@@ -34,12 +34,25 @@ def prhea(*args: str) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cycles", type=int, default=200)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--budget", type=int, default=2_000_000)
-    parser.add_argument("--envs", nargs="+", default=TASKS)
-    parser.add_argument("--use", nargs="+", default=[], metavar="ENV=RUN_DIR")
-    parser.add_argument("--section", default="TRAIN_SAME_STATES")
+    parser.add_argument("--cycles", type=int, default=200, help="training cycles to time per task")
+    parser.add_argument("--threads", type=int, default=2, help="threads of training and bench")
+    parser.add_argument(
+        "--budget",
+        type=int,
+        default=2_000_000,
+        help="simulator steps of a run trained here (no --use)",
+    )
+    parser.add_argument("--envs", nargs="+", default=TASKS, help="tasks (default: the paper's 8)")
+    parser.add_argument(
+        "--use",
+        nargs="+",
+        default=[],
+        metavar="ENV=RUN_DIR",
+        help="finished runs to bench instead of training one here",
+    )
+    parser.add_argument(
+        "--section", default="TRAIN_SAME_STATES", help="section of docs/benchmarks.md to write"
+    )
     args = parser.parse_args()
     runs = dict(item.split("=", 1) for item in args.use)
     folder = Path(tempfile.mkdtemp())

@@ -60,18 +60,41 @@ def windows(series: dict[str, np.ndarray], edges: np.ndarray) -> list[str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="Walker2d-v5")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    parser.add_argument("--budget", type=int, default=2_500_000)
-    parser.add_argument("--tau", type=float, default=0.02)
+    parser.add_argument("--env", default="Walker2d-v5", help="task to train")
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=[0, 1], help="one run per setting and seed"
+    )
+    parser.add_argument(
+        "--budget",
+        type=int,
+        default=2_500_000,
+        help="simulator steps per run (and how far runs are read)",
+    )
+    parser.add_argument(
+        "--tau", type=float, default=0.02, help="the lagged runs' --value-target-tau"
+    )
     parser.add_argument("--windows", type=int, default=5, help="windows of the budget")
-    parser.add_argument("--runs", type=Path, default=Path("runs/value-target"))
-    parser.add_argument("--use", nargs="*", default=[], metavar="LABEL=RUN_DIR")
+    parser.add_argument(
+        "--runs",
+        type=Path,
+        default=Path("runs/value-target"),
+        help="where runs are trained (or resumed)",
+    )
+    parser.add_argument(
+        "--use",
+        nargs="*",
+        default=[],
+        metavar="LABEL=RUN_DIR",
+        help="existing runs: paper/SEED or lagged/SEED instead of training it, another "
+        "LABEL/SEED added under LABEL",
+    )
     parser.add_argument(
         "--given-only", action="store_true", help="train nothing: only the --use runs"
     )
-    parser.add_argument("--section", default="VALUE_TARGET")
-    parser.add_argument("--figure", type=Path, default=FIGURE)
+    parser.add_argument(
+        "--section", default="VALUE_TARGET", help="section of docs/benchmarks.md to write"
+    )
+    parser.add_argument("--figure", type=Path, default=FIGURE, help="PNG figure to write")
     args = parser.parse_args()
     given = dict(item.split("=", 1) for item in args.use)
     settings = {"paper": None, f"tau={args.tau}": args.tau}
