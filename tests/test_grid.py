@@ -72,6 +72,8 @@ def write(tmp_path, text, name="grid.toml"):
         (HEAD + RHEA + RHEA, "algo name listed twice: r"),
         (HEAD + RHEA + "priority = 1.5\n", "priority must be an integer"),
         (HEAD + RHEA + "priority = { 'Ant-v5' = 1 }\n", "not one of its tasks"),
+        (HEAD + RHEA + "episode_seed = -1\n", "episode_seed must be in [0, 2147483647]"),
+        (HEAD + RHEA + "episode_seed = '100'\n", "episode_seed must be an integer"),
     ],
 )
 def test_bad_grids_are_refused(tmp_path, content, needle):
@@ -178,6 +180,32 @@ def test_env_kwargs_added_to_a_grid_change_its_jobs(tmp_path):
     assert changed_jobs(jobs_of(edited), out) == {
         "Hopper-v5/r/seed0": ['env_kwargs {} -> {"frame_skip": 5}']
     }
+
+
+def test_episode_seed_sets_the_env_seeds_and_may_change_until_an_episode_is_played(tmp_path):
+    grid = "tasks = ['Hopper-v5']\nseeds = [0, 1]\n"
+    algo = "episodes = 2\nmax_steps = 2\n[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 2\n"
+    default = jobs_of(load_grid(write(tmp_path, grid + algo, "a.toml")))
+    assert [[j.env_seed(i) for i in range(2)] for j in default] == [[10000, 10001], [20000, 20001]]
+    seeded = load_grid(write(tmp_path, grid + algo + "episode_seed = 100\n", "b.toml"))
+    assert [[j.env_seed(i) for i in range(2)] for j in jobs_of(seeded)] == [[100, 101]] * 2
+    run_experiment(seeded, tmp_path / "played", workers=1)
+    played = json.loads((tmp_path / "played/Hopper-v5/r/seed1/results.json").read_text())
+    assert [e["seed"] for e in played["episodes"]] == [100, 101]
+    out = tmp_path / "exp"
+    # a job that has not played yet (its training, say, is under way) takes the new seeds
+    folder = out / "Hopper-v5/r/seed0"
+    folder.mkdir(parents=True)
+    (folder / "job.json").write_text(json.dumps(default[0].settings()))
+    assert changed_jobs(jobs_of(seeded), out) == {}
+    # one that has played an episode keeps the seeds it played with
+    (folder / "episodes").mkdir()
+    (folder / "episodes" / "episode0.json").write_text("{}")
+    assert changed_jobs(jobs_of(seeded), out) == {"Hopper-v5/r/seed0": ["episode_seed None -> 100"]}
+    # and a grid that leaves it out matches a job.json written before the key existed
+    old = {k: v for k, v in default[0].settings().items() if k != "episode_seed"}
+    (folder / "job.json").write_text(json.dumps(old))
+    assert changed_jobs(default, out) == {}
 
 
 def test_more_episodes_play_only_the_missing_ones(tmp_path):

@@ -99,6 +99,8 @@ def changed_jobs(jobs: list[Job], out: Path) -> dict[str, list[str]]:
                 continue
             if key == "budget" and _trains_on(job, folder):
                 continue
+            if key == "episode_seed" and not _played_any(folder):
+                continue
             diffs.append(f"{key} {_short(old)} -> {_short(new)}")
         if diffs:
             changed[job.key] = diffs
@@ -116,12 +118,18 @@ def _trains_on(job: Job, folder: Path) -> bool:
     return trained <= job.budget
 
 
+def _played_any(folder: Path) -> bool:
+    """Whether a job has played (or begun) an evaluation episode."""
+    episodes = folder / "episodes"
+    return episodes.is_dir() and any(episodes.iterdir())
+
+
 def _short(value: Any) -> str:
     return json.dumps(value, sort_keys=True) if isinstance(value, dict | list) else str(value)
 
 
 # Settings that job.json files written before they existed leave out, at their value then
-SETTING_DEFAULTS: dict[str, Any] = {"env_kwargs": {}}
+SETTING_DEFAULTS: dict[str, Any] = {"env_kwargs": {}, "episode_seed": None}
 
 
 def _saved_settings(folder: Path) -> tuple[dict[str, Any], bool]:
@@ -247,8 +255,7 @@ def _run_job_locked(job: Job, out: Path, threads: int) -> dict[str, Any]:
             if summary.exists():
                 episodes.append(json.loads(summary.read_text()))
                 continue
-            # evaluation episodes of different training seeds use different env seeds
-            seed = 10_000 * (job.seed + 1) + i
+            seed = job.env_seed(i)
             if hasattr(agent, "play_resumable"):
                 partial = out / "episodes" / f"episode{i}.partial.npz"
                 partial.parent.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,12 @@ and optionally:
   with the paper's H = 20, NG = 5 unless `train` sets them, whatever H and NG it plays with;
 - `priority`: jobs of a higher priority start first (default 0; then the most work first),
   one value or a table per task, e.g. `priority = { "Hopper-v5" = 1 }` to have a cheap
-  task's trainings done before an expensive one's.
+  task's trainings done before an expensive one's;
+- `episode_seed`: evaluation episode i resets the env with `episode_seed + i`, one value or
+  a table per task (default `10000 x (seed + 1) + i`, so that each training seed plays its
+  own env seeds). `episode_seed = 100` plays the seeds on which prhea's priors are
+  measured (`prhea play --seed 100 --episodes 5`). A job that has not played an episode
+  yet may change it.
 
 A grid's `env_kwargs` table gives a task's `gymnasium.make` keyword arguments, e.g.
 `env_kwargs = { "Hopper-v5" = { xml_file = "my_hopper.xml" } }`.
@@ -39,6 +44,7 @@ from prhea.config import PlannerConfig, default_budget
 KINDS = ("rhea", "prhea", "ppo")
 PPO_BUDGET = 1_000_000  # env steps: the paper's PPO2 column is OpenAI Baselines' at 1M
 MAX_SEED = 2**31 - 1  # evaluation seeds are 10000 x (seed + 1) + i, within Gymnasium's range
+EPISODE_SEED_STRIDE = 10_000  # default evaluation seeds: 10000 x (training seed + 1) + i
 ALL_TASKS = "*"
 # Directory names: letters, digits, and . _ - : (a Gymnasium id like "Hopper-v5"); no "..".
 _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:-]*")
@@ -56,6 +62,7 @@ _ALGO_KEYS = {
     "planner",
     "train",
     "priority",
+    "episode_seed",
 }
 # TrainConfig fields a grid may not set in `train`: they are the job's own.
 _JOB_OWNED = {"env_id", "seed", "budget"}
@@ -91,6 +98,9 @@ class Algo:
     """Start priority per task id ("*": every task; default 0): jobs of a higher priority
     start first, and among equals the most work left first. It orders the work only, so it
     is not part of a job's settings."""
+    episode_seed: PerTask = field(default_factory=dict)
+    """The env seed of evaluation episode 0 per task id ("*": every task); episode i resets
+    with it + i. Default: 10000 x (seed + 1)."""
 
 
 @dataclass(frozen=True)
@@ -134,6 +144,19 @@ class Job:
             return int(value)
         return default_budget(self.task) if self.algo.kind == "prhea" else PPO_BUDGET
 
+    @property
+    def episode_seed(self) -> int | None:
+        """The grid's seed of evaluation episode 0, or None for the default."""
+        value = _for_task(self.algo.episode_seed, self.task)
+        return None if value is None else int(value)
+
+    def env_seed(self, episode: int) -> int:
+        """The env seed that evaluation episode `episode` resets with."""
+        first = self.episode_seed
+        if first is None:  # evaluation episodes of different training seeds differ
+            first = EPISODE_SEED_STRIDE * (self.seed + 1)
+        return first + episode
+
     def planner_config(self) -> PlannerConfig:
         """The planner it plays with (RHEA and p-RHEA)."""
         return PlannerConfig(
@@ -156,6 +179,7 @@ class Job:
             "planner": dict(sorted(self.algo.planner.items())),
             "train": dict(sorted(self.algo.train.items())),
             "env_kwargs": dict(sorted(self.env_kwargs.items())),
+            "episode_seed": self.episode_seed,
         }
 
 
@@ -168,6 +192,7 @@ def grid_from_json(data: dict[str, Any]) -> Grid:
                 "tasks": tuple(a["tasks"]) if a.get("tasks") is not None else None,
                 # (files from before per-task priorities hold one integer)
                 "priority": _per_task_json(a.get("priority", {})),
+                "episode_seed": a.get("episode_seed", {}),
             }
         )
         for a in data["algos"]
@@ -364,6 +389,9 @@ def _load_algo(path: Path, index: int, raw: Any, grid_tasks: tuple[str, ...]) ->
         planner=r.table_of("planner"),
         train=r.table_of("train"),
         priority=r.per_task("priority", own_tasks, lambda k, v: r.check_int(k, v, -1000, 1000)),
+        episode_seed=r.per_task(
+            "episode_seed", own_tasks, lambda k, v: r.check_int(k, v, 0, MAX_SEED)
+        ),
     )
     _check_settings(r, algo, own_tasks[0])
     return algo
