@@ -1,12 +1,15 @@
 """Ship a training run's networks as a pretrained prior, and measure it in real play.
 
     .venv/bin/python benchmarks/pretrained.py RUN_DIR [--episodes 5] [--seed 100] [--ship]
-        [--played EARLIER.json]
+        [--played EARLIER.json | --played JOB/results.json]
 
 Plays `--episodes` real episodes (seeds 100-104 by default, T = 1, H = 20, NG = 5) with the
 run's final networks and prints one JSON object (the run, its budget and training time, the
-returns). With `--ship` the weights are written to `src/prhea/pretrained/ENV.npz` (weights
-only, in the checkpoint format), which `--checkpoint pretrained` loads.
+returns). `--played` takes that play from an earlier output of this script, or from a grid
+job's `results.json` when RUN_DIR is that job's `train/` and it played the same seeds
+(`episode_seed = 100` in the grid, as `examples/priors.toml` has). With `--ship` the
+weights are written to `src/prhea/pretrained/ENV.npz` (weights only, in the checkpoint
+format), which `--checkpoint pretrained` loads.
 """
 
 from __future__ import annotations
@@ -38,8 +41,9 @@ def main() -> None:
         "--played",
         type=Path,
         default=None,
-        help="this script's JSON output of an earlier "
-        "run on the same RUN_DIR: ship its measured play instead of playing again",
+        help="this script's JSON output of an earlier run on the same RUN_DIR, or the "
+        "results.json of the grid job whose train/ RUN_DIR is: ship its measured play instead "
+        "of playing again",
     )
     args = parser.parse_args()
     header, arrays = checkpoint.load(args.run)
@@ -53,6 +57,8 @@ def main() -> None:
     budget = int(config["budget"]) or checkpoint_budget(env_id)
     if args.played is not None:
         summary = json.loads(args.played.read_text())
+        if "task" in summary:  # a grid job's results.json
+            summary = from_grid_job(args, summary, env_id, config, budget, steps, wall_s)
         if summary["run"] != str(args.run) or summary["training_sim_steps"] != steps:
             raise SystemExit(f"{args.played} measured another run than {args.run}")
         if args.ship:
@@ -76,6 +82,30 @@ def main() -> None:
     if args.ship:
         ship(args, header, arrays, summary)
     print(json.dumps(summary))
+
+
+def from_grid_job(args, results, env_id, config, budget, steps, wall_s) -> dict:
+    """This script's summary of the play that a grid job recorded after its training."""
+    if args.played.parent / "train" != args.run or results["task"] != env_id:
+        raise SystemExit(f"{args.played} is not the results of the job whose run is {args.run}")
+    seeds = [e["seed"] for e in results["episodes"]]
+    wanted = list(range(args.seed, args.seed + args.episodes))
+    if seeds != wanted:
+        raise SystemExit(f"{args.played} played seeds {seeds}, not {wanted}")
+    return {
+        "env": env_id,
+        "run": str(args.run),
+        "seed": config["seed"],
+        "budget": budget,
+        "value_target_tau": config.get("value_target_tau"),
+        "training_sim_steps": steps,
+        "training_wall_s": round(wall_s),
+        "returns": [round(e["return"], 1) for e in results["episodes"]],
+        "mean": round(results["mean"], 1),
+        "std": round(results["std"], 1),
+        "play_wall_s": round(sum(e["wall_s"] for e in results["episodes"])),
+        "played": str(args.played),
+    }
 
 
 def ship(args: argparse.Namespace, header: dict, arrays: dict, summary: dict) -> None:
