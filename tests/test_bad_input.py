@@ -1,5 +1,6 @@
 """Bad input gets one clear line and exit status 2, never a traceback."""
 
+import os
 import subprocess
 import sys
 
@@ -102,6 +103,45 @@ def test_non_mujoco_env_is_rejected_by_the_forward_model():
 
     with pytest.raises(UnsupportedEnvError, match="no MuJoCo state"):
         make_forward_model(gym.make("CartPole-v1"))
+
+
+SWING = """<mujoco><worldbody><body><joint name="j" type="hinge" axis="0 1 0"/>
+<geom type="capsule" fromto="0 0 0 0 0 1" size="0.05"/></body></worldbody>
+<actuator><motor joint="j" ctrlrange="-1 1"/></actuator></mujoco>"""
+
+
+def test_a_users_env_without_get_obs_is_one_line_before_any_planning(tmp_path):
+    # a MujocoEnv of one's own that builds its observation inline, in step() and reset_model()
+    xml = tmp_path / "swing.xml"
+    xml.write_text(SWING)
+    module = tmp_path / "swing_task.py"
+    module.write_text(
+        "import numpy as np, gymnasium as gym\n"
+        "from gymnasium.envs.mujoco.mujoco_env import MujocoEnv\n"
+        "class Swing(MujocoEnv):\n"
+        "    metadata = {'render_modes': ['rgb_array'], 'render_fps': 250}\n"
+        "    def __init__(self, **kw):\n"
+        f"        super().__init__({str(xml)!r}, 2, observation_space=gym.spaces.Box(\n"
+        "            -np.inf, np.inf, (2,)), **kw)\n"
+        "    def step(self, a):\n"
+        "        self.do_simulation(a, self.frame_skip)\n"
+        "        obs = np.concatenate([self.data.qpos, self.data.qvel])\n"
+        "        return obs, float(np.cos(self.data.qpos[0])), False, False, {}\n"
+        "    def reset_model(self):\n"
+        "        return np.concatenate([self.data.qpos, self.data.qvel])\n"
+        "gym.register('Swing-v0', entry_point=Swing, max_episode_steps=50)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-m", "prhea.cli", "play", "swing_task:Swing-v0", "--max-steps", "3"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(tmp_path)},
+    )
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.startswith("prhea: error: ") and "Traceback" not in result.stderr
+    assert "no _get_obs() method" in result.stderr
 
 
 def test_native_learner_without_the_kernel_is_one_line(monkeypatch, capsys, tmp_path):

@@ -1,5 +1,7 @@
 """Training: save/load round trips, resume equals uninterrupted, bad checkpoints, the CLI."""
 
+import csv
+import io
 import json
 import signal
 import subprocess
@@ -91,6 +93,21 @@ def test_a_lagged_value_target_bootstraps_the_targets_from_its_own_network(tmp_p
             np.testing.assert_allclose(trainer.target_value[name], old + 0.25 * (new - old))
     finally:
         trainer.close()
+
+
+def test_training_episodes_end_at_the_envs_own_time_limit(tmp_path):
+    # a task made with a 30-step TimeLimit (a user's own env, say) trains 30-step episodes,
+    # not the paper's 1000; an explicit max_episode_steps still wins
+    def lengths(run_dir):
+        rows = csv.DictReader(io.StringIO((run_dir / "progress.csv").read_text()))
+        return [int(row["length"]) for row in rows]
+
+    config = TrainConfig(**{**TINY, "budget": 12_000, "env_kwargs": {"max_episode_steps": 30}})
+    Trainer.create(config, tmp_path / "own", threads=1).run()
+    assert lengths(tmp_path / "own") and max(lengths(tmp_path / "own")) == 30
+    capped = TrainConfig(**{**TINY, "budget": 12_000, "max_episode_steps": 20})
+    Trainer.create(capped, tmp_path / "capped", threads=1).run()
+    assert lengths(tmp_path / "capped") and max(lengths(tmp_path / "capped")) == 20
 
 
 def test_checkpoint_round_trips_bit_for_bit(tmp_path):

@@ -392,7 +392,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-grad-norm", type=_positive_float, default=0.5, help="gradient clipping (global norm)"
     )
     group.add_argument(
-        "--max-episode-steps", type=_at_least(1), default=1000, help="episode length limit"
+        "--max-episode-steps",
+        type=_at_least(1),
+        default=None,
+        help="a training episode's length limit (default: the env's own time limit, 1000 "
+        "on the paper's tasks)",
     )
     group.add_argument(
         "--value-target-tau",

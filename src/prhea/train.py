@@ -44,7 +44,7 @@ from prhea.locks import DirectoryLock
 from prhea.mlp import mlp_forward
 from prhea.nets import LEAK, LearnConfig, init_params
 from prhea.planner import Planner, PlanResult, available_memory
-from prhea.play import check_reward
+from prhea.play import check_reward, episode_limit
 from prhea.prior import LearnedPrior
 from prhea.sim import make_env, make_forward_model
 from prhea.stopping import handling
@@ -106,7 +106,9 @@ class TrainConfig:
     rms_decay: float = LearnConfig.rms_decay
     rms_eps: float = LearnConfig.rms_eps
     max_grad_norm: float = LearnConfig.max_grad_norm
-    max_episode_steps: int = 1000
+    max_episode_steps: int | None = None
+    """A training episode's length limit. None: the env's own time limit (its spec's
+    `max_episode_steps`, 1000 on the paper's tasks, the paper's L), else 1000."""
     checkpoint_every_cycles: int = 500
     checkpoint_every_minutes: float = 5.0
     env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -122,7 +124,7 @@ class TrainConfig:
         if self.budget < 0:
             raise ValueError(f"budget must be >= 0, got {self.budget}")
         for name in ("buffer_size", "batch_size", "updates_per_cycle", "max_episode_steps"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"{name.replace('_', '-')} must be >= 1")
         if not 0 <= self.replay_start <= self.buffer_size:
             raise ValueError("replay-start must be between 0 and the buffer size")
@@ -189,6 +191,7 @@ class Trainer:
         self.config = config
         self.run_dir = Path(run_dir)
         self.env = make_env(config.env_id, **config.env_kwargs)
+        self.episode_steps = config.max_episode_steps or episode_limit(self.env)
         self.model = make_forward_model(self.env, threads)
         self.obs_dim, self.action_dim = self.model.obs_dim, self.model.action_dim
         seeds = np.random.SeedSequence(config.seed).spawn(3)
@@ -411,7 +414,7 @@ class Trainer:
             c.executed_steps += 1
             c.episode_length += 1
             c.episode_return += float(reward)
-            if terminated or c.episode_length >= cfg.max_episode_steps:
+            if terminated or c.episode_length >= self.episode_steps:
                 episode_over = True
                 break
         self.buffer.add(np.array(observations), plan.actions[:executed], returns[:executed])
@@ -584,7 +587,7 @@ class Trainer:
 def _restore_time_limit(env: Any, steps: int) -> None:
     """Set the step count of the env's TimeLimit wrapper, the env's own counter, to the steps
     of the episode so far, as it was when the checkpoint was written. (Training ends its
-    episodes itself, at `max_episode_steps`, so the count changes no result.)"""
+    episodes itself, at its episode length limit, so the count changes no result.)"""
     while env is not None:
         if isinstance(env, TimeLimit):
             env._elapsed_steps = steps

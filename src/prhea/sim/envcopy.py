@@ -24,7 +24,13 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from prhea.sim.mujoco import FULLPHYSICS, ForwardModel, SimState, run_workers
+from prhea.sim.mujoco import (
+    FULLPHYSICS,
+    ForwardModel,
+    SimState,
+    UnsupportedEnvError,
+    run_workers,
+)
 from prhea.sim.tasks import Record, Task
 
 
@@ -62,6 +68,14 @@ class EnvCopyModel(ForwardModel):
     """Exact path for any `MujocoEnv`: its own `step` on per-thread deep copies of the env."""
 
     def __init__(self, env: gym.Env, threads: int | None = None) -> None:
+        if not callable(getattr(env.unwrapped, "_get_obs", None)):
+            # the observation of a captured state (the policy prior's input) is the env's own
+            raise UnsupportedEnvError(
+                f"{env.spec.id if env.spec else type(env.unwrapped).__name__}: its env class "
+                f"{type(env.unwrapped).__name__} has no _get_obs() method; prhea reads the "
+                "observation of a simulated state with it, as Gymnasium's MuJoCo envs define "
+                "it (return the observation that step() and reset_model() return)"
+            )
         super().__init__(env, _GenericTask(env.unwrapped), threads)
         self._envs = [copy.deepcopy(self.env) for _ in range(self.threads)]
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
