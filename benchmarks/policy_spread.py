@@ -16,6 +16,8 @@ docs/benchmarks.md (POLICY_SPREAD).
 from __future__ import annotations
 
 import argparse
+import csv
+import io
 import json
 from pathlib import Path
 
@@ -48,6 +50,14 @@ def main() -> None:
     parser.add_argument("--section", action="store_true", help="write docs/benchmarks.md")
     args = parser.parse_args()
     for name in args.train:
+        if len(name.split(":")) not in (1, 3):
+            parser.error(f"--train {name}: give OPTIMIZER or OPTIMIZER:KNOTS:INTERPOLATION")
+    for item in args.use:
+        if "=" not in item:
+            parser.error(f"--use {item}: give NAME=RUN_DIR")
+    if not 0 < args.stage <= args.budget:
+        parser.error("--stage must be in [1, --budget]")
+    for name in args.train:
         train_in_stages(args, name)
     rows = []
     for name in args.train:
@@ -76,15 +86,19 @@ def train_in_stages(args: argparse.Namespace, name: str) -> None:
     record = spread_file(args.env, name)
     run_dir = record.parent / "train"
     done = record.read_text().splitlines() if record.exists() else []
-    for budget in range(args.stage, args.budget + 1, args.stage):
-        if budget <= args.stage * len(done):
+    reached = max((json.loads(line)["sim_steps"] for line in done), default=0)
+    for budget in [*range(args.stage, args.budget, args.stage), args.budget]:
+        if budget <= reached:
             continue
         if (run_dir / "checkpoint.npz").exists():
             trainer = Trainer.resume(run_dir, args.threads, budget=budget)
         else:
             config = TrainConfig(env_id=args.env, seed=0, budget=budget, **settings)
             trainer = Trainer.create(config, run_dir, args.threads)
-        trainer.run()
+        counters = trainer.run()
+        if counters.sim_steps < budget:  # stopped by a signal: it checkpointed
+            raise SystemExit(f"{run_dir}: interrupted at {counters.sim_steps:,}; rerun to go on")
+        reached = counters.sim_steps
         done.append(json.dumps(reading(run_dir, name)))
         atomic_write_bytes(record, ("\n".join(done) + "\n").encode())
         print(done[-1], flush=True)
@@ -95,8 +109,8 @@ def reading(run_dir: Path, name: str) -> dict:
     from prhea import checkpoint
 
     header, arrays = checkpoint.load(run_dir)
-    lines = (run_dir / "progress.csv").read_text().splitlines()
-    scores = [float(line.split(",")[3]) for line in lines[1:]]
+    rows = csv.DictReader(io.StringIO((run_dir / "progress.csv").read_text()))
+    scores = [float(row["score"]) for row in rows]
     return {
         "name": name,
         "sim_steps": int(header["counters"]["sim_steps"]),

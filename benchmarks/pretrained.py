@@ -54,12 +54,15 @@ def main() -> None:
     command += ["--seed", str(args.seed), "--json", "--no-progress"]
     if args.threads:
         command += ["--threads", str(args.threads)]
+    env_kwargs = config.get("env_kwargs", {})
+    if env_kwargs:  # e.g. Humanoid's prior observes no contact forces
+        command += ["--env-kwargs", *(f"{k}:{v!r}" for k, v in env_kwargs.items())]
     budget = int(config["budget"]) or checkpoint_budget(env_id)
     if args.played is not None:
         summary = json.loads(args.played.read_text())
         if "task" in summary:  # a grid job's results.json
             summary = from_grid_job(args, summary, env_id, config, budget, steps, wall_s)
-        if summary["run"] != str(args.run) or summary["training_sim_steps"] != steps:
+        elif summary["run"] != str(args.run) or summary["training_sim_steps"] != steps:
             raise SystemExit(f"{args.played} measured another run than {args.run}")
         if args.ship:
             ship(args, header, arrays, summary)
@@ -72,6 +75,7 @@ def main() -> None:
         "seed": config["seed"],
         "budget": budget,
         "value_target_tau": config.get("value_target_tau"),
+        "env_kwargs": env_kwargs,
         "training_sim_steps": steps,
         "training_wall_s": round(wall_s),
         "returns": [round(e["return"], 1) for e in played["episodes"]],
@@ -84,10 +88,32 @@ def main() -> None:
     print(json.dumps(summary))
 
 
-def from_grid_job(args, results, env_id, config, budget, steps, wall_s) -> dict:
+# What a grid job's play must have been to stand for the prior's: p-RHEA, T = 1, H = 20,
+# NG = 5, CMA-ES per step, whole episodes
+PRIOR_PLAY = {"kind": "prhea", "horizon": 20, "generations": 5, "planner": {}, "max_steps": None}
+
+
+def from_grid_job(
+    args: argparse.Namespace,
+    results: dict,
+    env_id: str,
+    config: dict,
+    budget: int,
+    steps: int,
+    wall_s: float,
+) -> dict:
     """This script's summary of the play that a grid job recorded after its training."""
-    if args.played.parent / "train" != args.run or results["task"] != env_id:
+    job = args.played.resolve().parent
+    if job / "train" != args.run.resolve() or results["task"] != env_id:
         raise SystemExit(f"{args.played} is not the results of the job whose run is {args.run}")
+    settings = json.loads((job / "job.json").read_text())  # every setting of the job
+    other = {k: settings.get(k) for k, v in PRIOR_PLAY.items() if settings.get(k) != v}
+    if settings.get("budget") != budget:
+        other["budget"] = settings.get("budget")
+    if other:
+        raise SystemExit(f"{job} did not play as the prior plays ({other}; wanted {PRIOR_PLAY})")
+    if settings.get("env_kwargs", {}) != config.get("env_kwargs", {}):
+        raise SystemExit(f"{job} played with other env_kwargs than {args.run}'s")
     seeds = [e["seed"] for e in results["episodes"]]
     wanted = list(range(args.seed, args.seed + args.episodes))
     if seeds != wanted:
@@ -98,6 +124,7 @@ def from_grid_job(args, results, env_id, config, budget, steps, wall_s) -> dict:
         "seed": config["seed"],
         "budget": budget,
         "value_target_tau": config.get("value_target_tau"),
+        "env_kwargs": config.get("env_kwargs", {}),
         "training_sim_steps": steps,
         "training_wall_s": round(wall_s),
         "returns": [round(e["return"], 1) for e in results["episodes"]],
@@ -115,6 +142,9 @@ def ship(args: argparse.Namespace, header: dict, arrays: dict, summary: dict) ->
     params = checkpoint.params_from(arrays, header["obs_dim"], header["action_dim"])
     tau = config.get("value_target_tau")
     options = f" --value-target-tau {tau}" if tau is not None else ""
+    env_kwargs = config.get("env_kwargs", {})
+    if env_kwargs:
+        options += " --env-kwargs " + " ".join(f"{k}:{v!r}" for k, v in env_kwargs.items())
     note = (
         f"prhea train {env_id} --seed {config['seed']}{options} ({budget / 1e6:g}M simulator "
         f"steps); real play {summary['mean']} +- {summary['std']} over seeds "
@@ -122,7 +152,7 @@ def ship(args: argparse.Namespace, header: dict, arrays: dict, summary: dict) ->
     )
     checkpoint.save_weights(
         PRETRAINED / f"{env_id}.npz", env_id, header["obs_dim"], header["action_dim"],
-        params, note,
+        params, note, env_kwargs,
     )  # fmt: skip
     summary["shipped"] = str(PRETRAINED / f"{env_id}.npz")
 

@@ -154,3 +154,20 @@ def test_native_learner_without_the_kernel_is_one_line(monkeypatch, capsys, tmp_
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--learner jax" in err[0] and "PRHEA_NO_NATIVE" in err[0]
     assert not run_dir.exists()  # refused before the run directory is made
+
+
+def test_a_prior_made_with_env_kwargs_names_them_when_the_env_does_not_fit(tmp_path):
+    from prhea import checkpoint
+    from prhea.mlp import param_shapes
+
+    # Hopper-v5 observes its x position too with this argument: 12 values, not 11
+    kwargs = {"exclude_current_positions_from_observation": False}
+    params = {k: np.zeros(shape, np.float32) for k, shape in param_shapes(12, 3).items()}
+    path = tmp_path / "prior.npz"
+    checkpoint.save_weights(path, "Hopper-v5", 12, 3, params, "test", env_kwargs=kwargs)
+    play = ["play", "Hopper-v5", "--algo", "prhea", "--checkpoint", str(path), "--max-steps", "1"]
+    result = run_cli(*play)
+    assert result.returncode == 2, result.stderr
+    assert "--env-kwargs exclude_current_positions_from_observation:False" in result.stderr
+    fitted = run_cli(*play, "--env-kwargs", "exclude_current_positions_from_observation:False")
+    assert fitted.returncode == 0, fitted.stderr

@@ -208,6 +208,31 @@ def test_episode_seed_sets_the_env_seeds_and_may_change_until_an_episode_is_play
     assert changed_jobs(default, out) == {}
 
 
+def test_force_on_an_evaluation_change_keeps_the_training(tmp_path):
+    grid = "tasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 1\n"
+    algo = "[[algos]]\nname = 'p'\nalgo = 'prhea'\n"
+    (before,) = jobs_of(load_grid(write(tmp_path, grid + algo, "a.toml")))
+    out = tmp_path / "exp"
+    folder = out / before.key
+    (folder / "train").mkdir(parents=True)
+    (folder / "train" / "checkpoint.npz").write_bytes(b"a training of hours")
+    (folder / "episodes").mkdir()
+    (folder / "episodes" / "episode0.json").write_text("{}")
+    (folder / "results.json").write_text(json.dumps({"episodes": [{}]}))
+    (folder / "job.json").write_text(json.dumps(before.settings()))
+    replay = load_grid(write(tmp_path, grid + algo + "episode_seed = 100\nhorizon = 50\n"))
+    with pytest.raises(ExperimentError, match="episode_seed None -> 100, horizon 20 -> 50"):
+        experiment._open_jobs(jobs_of(replay), out, force=False)
+    experiment._open_jobs(jobs_of(replay), out, force=True)
+    assert (folder / "train" / "checkpoint.npz").read_bytes() == b"a training of hours"
+    assert not (folder / "episodes").exists() and not (folder / "results.json").exists()
+    assert json.loads((folder / "job.json").read_text())["episode_seed"] == 100
+    # a change to what it trains with deletes the training too
+    retrain = load_grid(write(tmp_path, grid + algo + "train = { value_target_tau = 0.02 }\n"))
+    experiment._open_jobs(jobs_of(retrain), out, force=True)
+    assert not folder.exists()
+
+
 def test_more_episodes_play_only_the_missing_ones(tmp_path):
     grid = HEAD + "max_steps = 3\n[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 3\n"
     out = tmp_path / "exp"

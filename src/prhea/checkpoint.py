@@ -109,10 +109,23 @@ def check_task(header: dict[str, Any], env_id: str, obs_dim: int, action_dim: in
     if header.get("env_id") != env_id:
         raise CheckpointError(f"checkpoint is for {header.get('env_id')!r}, not {env_id!r}")
     if (header.get("obs_dim"), header.get("action_dim")) != (obs_dim, action_dim):
+        kwargs = trained_env_kwargs(header)
+        made_with = (
+            f"; it was made with --env-kwargs {' '.join(f'{k}:{v!r}' for k, v in kwargs.items())}"
+            if kwargs
+            else ""
+        )
         raise CheckpointError(
             f"checkpoint has obs/action sizes {header.get('obs_dim')}/{header.get('action_dim')}"
-            f", {env_id} has {obs_dim}/{action_dim}"
+            f", {env_id} has {obs_dim}/{action_dim}{made_with}"
         )
+
+
+def trained_env_kwargs(header: dict[str, Any]) -> dict[str, Any]:
+    """The `gymnasium.make` keyword arguments a checkpoint's networks were trained with."""
+    if "env_kwargs" in header:  # weights
+        return dict(header["env_kwargs"])
+    return dict(header.get("config", {}).get("env_kwargs", {}))
 
 
 def params_from(arrays: dict[str, np.ndarray], obs_dim: int, action_dim: int) -> dict:
@@ -129,9 +142,16 @@ def params_from(arrays: dict[str, np.ndarray], obs_dim: int, action_dim: int) ->
 
 
 def save_weights(
-    path: Path, env_id: str, obs_dim: int, action_dim: int, params: dict, note: str = ""
+    path: Path,
+    env_id: str,
+    obs_dim: int,
+    action_dim: int,
+    params: dict,
+    note: str = "",
+    env_kwargs: dict[str, Any] | None = None,
 ) -> None:
-    """A weights-only checkpoint (kind "weights"): what `prhea play --algo prhea` needs."""
+    """A weights-only checkpoint (kind "weights"): what `prhea play --algo prhea` needs.
+    `env_kwargs`: the `gymnasium.make` keyword arguments it was trained with, if any."""
     save(
         path,
         {
@@ -140,6 +160,7 @@ def save_weights(
             "obs_dim": obs_dim,
             "action_dim": action_dim,
             "note": note,
+            **({"env_kwargs": dict(env_kwargs)} if env_kwargs else {}),
         },
         {f"params/{k}": np.asarray(v, dtype=np.float32) for k, v in params.items()},
     )

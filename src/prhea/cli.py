@@ -425,8 +425,8 @@ def build_parser() -> argparse.ArgumentParser:
             "its settings (job.json): a rerun of an edited grid refuses the jobs whose settings "
             "changed, unless --force; a job given more episodes plays the missing ones, and a "
             "p-RHEA job given another training budget (no less than it has trained) trains on to "
-            "it and plays again. One prhea experiment at a time may write an experiment "
-            "directory."
+            "it and plays again; a job may change its episode_seed until it has played an episode. "
+            "One prhea experiment at a time may write an experiment directory."
         ),
     )
     experiment.add_argument("grid", type=Path, help="grid file (TOML), e.g. examples/small.toml")
@@ -434,7 +434,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--force",
         action="store_true",
         help="delete and rerun the jobs whose settings differ from those they ran with "
-        "(without it such a grid is refused, naming the jobs and what changed)",
+        "(without it such a grid is refused, naming the jobs and what changed); a p-RHEA or "
+        "PPO job whose changes are all to its evaluation (episode_seed, episodes, max_steps, "
+        "horizon, generations) keeps its training and plays its episodes again",
     )
     experiment.add_argument(
         "--status",
@@ -899,7 +901,10 @@ def _check_resume_options(args: argparse.Namespace) -> None:
         if name not in flat:
             conflicts.append(f"{option} (not a setting of a saved run)")
         elif json.dumps(given, sort_keys=True) != json.dumps(flat[name], sort_keys=True):
-            conflicts.append(f"{option} {given} (the run has {flat[name]})")
+            has = flat[name]
+            if name == "max_episode_steps" and has is None:
+                has = "the env's own time limit"
+            conflicts.append(f"{option} {given} (the run has {has})")
     if conflicts:
         raise UsageError(
             f"--resume {args.resume} continues the saved run; these options would change it: "

@@ -6,8 +6,10 @@ settings), `train/` (a training run, for p-RHEA and PPO), `episodes/` and `resul
 an interrupted training run is resumed (`prhea.train`), and an interrupted job replays only
 its unfinished episodes, a long episode from where it stopped. A rerun of an edited grid is
 checked against each job's `job.json`: a job whose settings changed is refused (or, with
-`force`, deleted and run again); a job given more episodes plays the missing ones, and a
-p-RHEA job given another budget, no less than it has trained, trains on to it. Jobs run
+`force`, deleted and run again, or only played again where only its evaluation changed); a
+job given more episodes plays the missing ones, a p-RHEA job given another budget, no less
+than it has trained, trains on to it, and a job that has played no episode yet may change
+its `episode_seed`. Jobs run
 the most work first, with the machine's cores split between the concurrent jobs, and one
 `prhea experiment` at a time holds an experiment directory. `prhea.timeleft` reads the time
 left off the jobs' files; Ctrl-C or SIGTERM stops the grid and its running jobs cleanly.
@@ -121,7 +123,19 @@ def _trains_on(job: Job, folder: Path) -> bool:
 def _played_any(folder: Path) -> bool:
     """Whether a job has played (or begun) an evaluation episode."""
     episodes = folder / "episodes"
-    return episodes.is_dir() and any(episodes.iterdir())
+    return (folder / "results.json").exists() or (episodes.is_dir() and any(episodes.iterdir()))
+
+
+# Settings that decide only a job's evaluation episodes, not its training (p-RHEA trains
+# with its `train` table's H and NG, whatever it plays with)
+PLAY_ONLY = {"episode_seed", "episodes", "max_steps", "horizon", "generations"}
+
+
+def _replays_only(job: Job, folder: Path, diffs: list[str]) -> bool:
+    """Whether `--force` on a changed job need only play its episodes again: its training
+    is done or under way and every change is to the evaluation."""
+    keys = {diff.split(" ", 1)[0] for diff in diffs}
+    return job.algo.kind != "rhea" and (folder / "train").is_dir() and keys <= PLAY_ONLY
 
 
 def _short(value: Any) -> str:
@@ -182,7 +196,11 @@ def _open_jobs(jobs: list[Job], out: Path, force: bool) -> None:
         )
     for job in jobs:
         folder = out / job.key
-        if job.key in changed:
+        if job.key in changed and _replays_only(job, folder, changed[job.key]):
+            (folder / "results.json").unlink(missing_ok=True)  # the training stays
+            shutil.rmtree(folder / "episodes", ignore_errors=True)
+            atomic_write_bytes(folder / JOB_FILE, json.dumps(job.settings(), indent=1).encode())
+        elif job.key in changed:
             shutil.rmtree(folder)
         elif folder.exists():
             results = folder / "results.json"

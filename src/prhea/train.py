@@ -4,7 +4,8 @@ Each cycle plans from the real env's state with the learned prior, executes
 T = max(1, floor(L*/2)) steps of the best sequence in the real Gymnasium env (checking every
 reward against the planner's prediction), stores the T (state, action, R_t) samples, and runs
 NT minibatch updates once the buffer holds V_start samples. Episodes end at a terminal state
-or after 1000 steps. The budget counts simulator steps spent planning.
+or at the env's own time limit (`max_episode_steps`: 1000 on the paper's tasks, its L). The
+budget counts simulator steps spent planning.
 
 A run directory holds `config.json`, `progress.csv` (one row per finished episode),
 TensorBoard event files (`prhea.events`), `checkpoint.npz` (`prhea.checkpoint`) and
@@ -108,7 +109,8 @@ class TrainConfig:
     max_grad_norm: float = LearnConfig.max_grad_norm
     max_episode_steps: int | None = None
     """A training episode's length limit. None: the env's own time limit (its spec's
-    `max_episode_steps`, 1000 on the paper's tasks, the paper's L), else 1000."""
+    `max_episode_steps`: 1000 on the paper's tasks, the paper's L; 1000 where the env has
+    none)."""
     checkpoint_every_cycles: int = 500
     checkpoint_every_minutes: float = 5.0
     env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)

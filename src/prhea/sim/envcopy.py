@@ -10,7 +10,9 @@ before the last integration), which the full physics state does not hold. A chec
 every MjData array whose size the model fixes (`data/<name>`), which is all that `mj_step`
 and a Python `step` can read before simulating; the constraint arrays, sized per step, are
 recomputed by `mj_step`. Attributes of an env class of its own (counters kept in Python) are
-not part of the state.
+not part of the state. The observation of a captured state, which the policy prior reads, is
+the env's `_get_obs()`, as Gymnasium's MuJoCo envs define it; an env class without one is
+refused.
 """
 
 from __future__ import annotations

@@ -62,7 +62,7 @@ class UnsupportedEnvError(ValueError):
 
 SUPPORTED = (
     "supported: " + ", ".join(PAPER_TASKS) + " (native), or any Gymnasium env whose unwrapped "
-    "env is a gymnasium.envs.mujoco.MujocoEnv (exact, slower)"
+    "env is a gymnasium.envs.mujoco.MujocoEnv with a _get_obs() method (exact, slower)"
 )
 
 
