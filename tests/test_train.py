@@ -64,6 +64,29 @@ def test_resume_equals_uninterrupted(tmp_path, settings):
     assert list((tmp_path / "straight" / "tb").glob("events.out.tfevents.*"))
 
 
+def test_a_resume_on_a_machine_whose_arithmetic_differs_warns(tmp_path, monkeypatch):
+    # OpenBLAS picks its kernels per CPU (AVX-512 and AVX2 ones round differently), so a run
+    # moved to another CPU goes on, but not bit for bit as it would have where it started
+    trainer = Trainer.create(TrainConfig(**TINY), tmp_path / "run", threads=1)
+    trainer.run(stop_after_cycles=2)
+    trainer.close()
+    header, _ = checkpoint.load(tmp_path / "run")
+    assert header["numerics"] == checkpoint.numerics()
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the same machine: no warning
+        Trainer.resume(tmp_path / "run", threads=1).close()
+    elsewhere = {**checkpoint.numerics(), "blas": ["openblas SkylakeX"]}
+    monkeypatch.setattr(checkpoint, "numerics", lambda: elsewhere)
+    trainer = Trainer.create(TrainConfig(**TINY), tmp_path / "moved", threads=1)
+    trainer.run(stop_after_cycles=2)
+    trainer.close()
+    monkeypatch.undo()
+    with pytest.warns(UserWarning, match="arithmetic differs .blas .'openblas SkylakeX'. there"):
+        Trainer.resume(tmp_path / "moved", threads=1).close()
+
+
 def test_a_lagged_value_target_bootstraps_the_targets_from_its_own_network(tmp_path):
     from prhea.nets import NumpyNets
 

@@ -52,6 +52,28 @@ def versions() -> dict[str, str]:
     }
 
 
+def numerics() -> dict[str, Any]:
+    """What sets the last bits of prhea's arithmetic on this machine besides the library
+    versions: the CPU architecture, the kernels each BLAS picked for this CPU (OpenBLAS
+    chooses per CPU: AVX-512 and AVX2 kernels round differently) and NumPy's SIMD targets.
+    A run repeats bit for bit only where these match too."""
+    import platform
+
+    from threadpoolctl import threadpool_info
+
+    blas = sorted(
+        {
+            f"{info.get('internal_api')} {info.get('architecture')}"
+            for info in threadpool_info()
+            if info.get("user_api") == "blas"
+        }
+    )
+    umath = getattr(getattr(np, "_core", None), "_multiarray_umath", None)
+    features = getattr(umath, "__cpu_features__", {})
+    simd = [t for t in getattr(umath, "__cpu_dispatch__", ()) if features.get(t)]
+    return {"machine": platform.machine(), "blas": blas, "numpy_simd": simd}
+
+
 def save(path: Path, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
     """Write `arrays` and `header` (plus format, versions and array shapes) atomically."""
     arrays = {name: np.asarray(value) for name, value in arrays.items()}
@@ -62,6 +84,7 @@ def save(path: Path, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> N
         "format": FORMAT,
         "version": VERSION,
         "versions": versions(),
+        "numerics": numerics(),
         **header,
         "arrays": {n: {"shape": list(a.shape), "dtype": str(a.dtype)} for n, a in arrays.items()},
     }
