@@ -19,6 +19,7 @@ import argparse
 import csv
 import io
 import json
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -126,7 +127,7 @@ def write_doc(args: argparse.Namespace, rows: list[dict]) -> None:
     sys.path.insert(0, str(Path(__file__).parent))
     from docsection import write_section
 
-    command = " ".join(["benchmarks/policy_spread.py", *sys.argv[1:]])
+    command = shlex.join(["benchmarks/policy_spread.py", *sys.argv[1:]])
     lines = [
         f"Command: `.venv/bin/python {command}`.",
         "",
