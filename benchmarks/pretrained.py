@@ -69,20 +69,7 @@ def main() -> None:
         print(json.dumps(summary))
         return
     played = json.loads(subprocess.run(command, capture_output=True, text=True, check=True).stdout)
-    summary = {
-        "env": env_id,
-        "run": str(args.run),
-        "seed": config["seed"],
-        "budget": budget,
-        "value_target_tau": config.get("value_target_tau"),
-        "env_kwargs": env_kwargs,
-        "training_sim_steps": steps,
-        "training_wall_s": round(wall_s),
-        "returns": [round(e["return"], 1) for e in played["episodes"]],
-        "mean": round(played["mean"], 1),
-        "std": round(played["std"], 1),
-        "play_wall_s": round(sum(e["wall_s"] for e in played["episodes"])),
-    }
+    summary = summarise(args, env_id, config, budget, steps, wall_s, played)
     if args.ship:
         ship(args, header, arrays, summary)
     print(json.dumps(summary))
@@ -118,6 +105,21 @@ def from_grid_job(
     wanted = list(range(args.seed, args.seed + args.episodes))
     if seeds != wanted:
         raise SystemExit(f"{args.played} played seeds {seeds}, not {wanted}")
+    summary = summarise(args, env_id, config, budget, steps, wall_s, results)
+    return {**summary, "played": str(args.played)}
+
+
+def summarise(
+    args: argparse.Namespace,
+    env_id: str,
+    config: dict,
+    budget: int,
+    steps: int,
+    wall_s: float,
+    played: dict,
+) -> dict:
+    """The run and its real play (`prhea play --json`'s output or a grid's results.json:
+    both have `episodes`, `mean` and `std`)."""
     return {
         "env": env_id,
         "run": str(args.run),
@@ -127,11 +129,10 @@ def from_grid_job(
         "env_kwargs": config.get("env_kwargs", {}),
         "training_sim_steps": steps,
         "training_wall_s": round(wall_s),
-        "returns": [round(e["return"], 1) for e in results["episodes"]],
-        "mean": round(results["mean"], 1),
-        "std": round(results["std"], 1),
-        "play_wall_s": round(sum(e["wall_s"] for e in results["episodes"])),
-        "played": str(args.played),
+        "returns": [round(e["return"], 1) for e in played["episodes"]],
+        "mean": round(played["mean"], 1),
+        "std": round(played["std"], 1),
+        "play_wall_s": round(sum(e["wall_s"] for e in played["episodes"])),
     }
 
 
