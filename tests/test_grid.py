@@ -233,6 +233,32 @@ def test_force_on_an_evaluation_change_keeps_the_training(tmp_path):
     assert not folder.exists()
 
 
+def test_only_runs_the_jobs_its_patterns_match(tmp_path):
+    grid = load_grid(
+        write(
+            tmp_path,
+            "tasks = ['Hopper-v5', 'InvertedPendulum-v5']\nseeds = [0, 1]\nepisodes = 1\n"
+            "max_steps = 2\n[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 2\n",
+        )
+    )
+    out = tmp_path / "exp"
+    results = run_experiment(grid, out, workers=1, only=("Hopper-v5/*", "*/seed1"))
+    keys = sorted(f"{r['task']}/{r['algo']}/seed{r['seed']}" for r in results)
+    assert keys == ["Hopper-v5/r/seed0", "Hopper-v5/r/seed1", "InvertedPendulum-v5/r/seed1"]
+    assert not (out / "InvertedPendulum-v5/r/seed0").exists()
+    with pytest.raises(ExperimentError, match="--only 'Walker2d-v5/.' matches none"):
+        run_experiment(grid, out, workers=1, only=("Walker2d-v5/*",))
+    status = run_cli("experiment", str(tmp_path / "grid.toml"), "--out", str(out), "--status",
+                     "--only", "InvertedPendulum-v5/*")  # fmt: skip
+    assert status.returncode == 0, status.stderr
+    lines = status.stdout.strip().splitlines()
+    assert [line.split()[0] for line in lines[:-1]] == [
+        "InvertedPendulum-v5/r/seed0",
+        "InvertedPendulum-v5/r/seed1",
+    ]
+    assert lines[-1].startswith("1 of 2 jobs finished")
+
+
 def test_more_episodes_play_only_the_missing_ones(tmp_path):
     grid = HEAD + "max_steps = 3\n[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 3\n"
     out = tmp_path / "exp"

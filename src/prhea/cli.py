@@ -466,6 +466,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the jobs as Ray tasks: on the cluster at ADDRESS, or on a Ray started here "
         "when no address is given (pip install 'prhea[ray]')",
     )
+    experiment.add_argument(
+        "--only",
+        nargs="+",
+        default=(),
+        metavar="PATTERN",
+        help="run (or, with --status, show) only the jobs whose TASK/ALGO/seedN matches one of "
+        "these shell-style patterns, e.g. 'Hopper-v5/*' or '*/ppo/seed1' (quote them); the "
+        "others are left as they are",
+    )
     experiment.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     report = sub.add_parser(
@@ -719,7 +728,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from prhea.experiment import duration_text, jobs_of, load_grid, run_experiment
+    from prhea.experiment import duration_text, jobs_of, load_grid, run_experiment, select_jobs
 
     grid = load_grid(args.grid)
     for task in grid.tasks:
@@ -728,10 +737,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.status:
         from prhea.experiment import grid_status
 
-        print("\n".join(grid_status(grid, out, args.workers)))
+        print("\n".join(grid_status(grid, out, args.workers, tuple(args.only))))
         return 0
     bar = _progress(
-        len(jobs_of(grid)),
+        len(select_jobs(jobs_of(grid), tuple(args.only))),
         f"experiment {grid.name}",
         args.no_progress,
         bar_format="{desc}: {n_fmt}/{total_fmt} jobs done [{elapsed}{postfix}]",
@@ -742,7 +751,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         bar.n = done
         bar.refresh()
 
-    results = run_experiment(grid, out, args.workers, progress, args.ray, args.force)
+    results = run_experiment(
+        grid, out, args.workers, progress, args.ray, args.force, tuple(args.only)
+    )
     bar.close()
     print(f"{len(results)} jobs finished in {out}; next: prhea report {out}", file=sys.stderr)
     print(out)

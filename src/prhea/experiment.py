@@ -18,6 +18,7 @@ left off the jobs' files; Ctrl-C or SIGTERM stops the grid and its running jobs 
 from __future__ import annotations
 
 import contextlib
+import fnmatch
 import json
 import math
 import multiprocessing
@@ -215,10 +216,13 @@ def _open_jobs(jobs: list[Job], out: Path, force: bool) -> None:
             atomic_write_bytes(folder / JOB_FILE, json.dumps(job.settings(), indent=1).encode())
 
 
-def grid_status(grid: Grid, out: Path, workers: int | None = None) -> list[str]:
+def grid_status(
+    grid: Grid, out: Path, workers: int | None = None, only: tuple[str, ...] = ()
+) -> list[str]:
     """Where a grid stands, as lines for a person: each job's training steps and episodes,
-    and the time left at the speed the jobs' files record (per job, as they ran)."""
-    jobs = jobs_of(grid)
+    and the time left at the speed the jobs' files record (per job, as they ran); `only`
+    selects jobs as `run_experiment`'s does."""
+    jobs = select_jobs(jobs_of(grid), only)
     workers = max(1, min(workers or default_threads(), len(jobs)))
     time_left = TimeLeft(jobs, out)
     rows = time_left.jobs_files()  # read once, so that all the lines agree
@@ -360,6 +364,20 @@ def _run_job_portable(
         return result, _read_tree(Path(folder))
 
 
+def select_jobs(jobs: list[Job], only: tuple[str, ...] = ()) -> list[Job]:
+    """The jobs whose key (TASK/ALGO/seedN) matches one of the shell-style patterns `only`
+    (all of them without patterns); a pattern that matches no job is an error."""
+    if not only:
+        return list(jobs)
+    for pattern in only:
+        if not any(fnmatch.fnmatchcase(job.key, pattern) for job in jobs):
+            raise ExperimentError(
+                f"--only {pattern!r} matches none of the grid's jobs, which are TASK/ALGO/seedN "
+                f"(e.g. {jobs[0].key}; patterns like 'Hopper-v5/*' or '*/ppo/seed1')"
+            )
+    return [job for job in jobs if any(fnmatch.fnmatchcase(job.key, p) for p in only)]
+
+
 def run_experiment(
     grid: Grid,
     out: Path,
@@ -367,10 +385,12 @@ def run_experiment(
     progress: Callable[[int, int, int, float], None] | None = None,
     ray_address: str | None = None,
     force: bool = False,
+    only: tuple[str, ...] = (),
 ) -> list[dict[str, Any]]:
-    """Run every unfinished job of `grid` under `out`, `workers` at a time, holding `out`'s
-    lock. Job directories whose settings differ from the grid's are refused, or with
-    `force` deleted and rerun (`changed_jobs`).
+    """Run every unfinished job of `grid` under `out` (or those that `only`'s patterns
+    select, `select_jobs`), `workers` at a time, holding `out`'s lock. Job directories
+    whose settings differ from the grid's are refused, or with `force` deleted and rerun
+    (`changed_jobs`).
 
     With `ray_address` ("local" for a Ray started here), the jobs are Ray tasks of
     `threads` CPUs each. The unfinished jobs start in order of their estimated work left,
@@ -379,19 +399,20 @@ def run_experiment(
     `ExperimentError` names every failed job with its error.
     `progress(done, running, total, seconds_left)` is called as jobs start and finish, and
     every `PROGRESS_EVERY_S` between (`TimeLeft` estimates the time left)."""
+    jobs = select_jobs(jobs_of(grid), only)
     with locked(out, "experiment directory"):
-        return _run_experiment_locked(grid, out, workers, progress, ray_address, force)
+        return _run_experiment_locked(grid, jobs, out, workers, progress, ray_address, force)
 
 
 def _run_experiment_locked(
     grid: Grid,
+    jobs: list[Job],
     out: Path,
     workers: int | None,
     progress: Callable[[int, int, int, float], None] | None,
     ray_address: str | None,
     force: bool,
 ) -> list[dict[str, Any]]:
-    jobs = jobs_of(grid)
     _open_jobs(jobs, out, force)
     atomic_write_bytes(out / "grid.json", json.dumps(asdict(grid), indent=1).encode())
     cores = default_threads()
