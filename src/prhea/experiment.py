@@ -10,8 +10,9 @@ checked against each job's `job.json`: a job whose settings changed is refused (
 job given more episodes plays the missing ones, a p-RHEA job given another budget, no less
 than it has trained, trains on to it, and a job that has played no episode yet may change
 its `episode_seed`. Jobs run the most work first, with the machine's cores split between
-the concurrent jobs, and one `prhea experiment` at a time holds an experiment directory. `prhea.timeleft` reads the time
-left off the jobs' files; Ctrl-C or SIGTERM stops the grid and its running jobs cleanly.
+the concurrent jobs, and one `prhea experiment` at a time holds an experiment directory.
+`prhea.timeleft` reads the time left off the jobs' files; Ctrl-C or SIGTERM stops the grid
+and its running jobs cleanly.
 """
 
 from __future__ import annotations
