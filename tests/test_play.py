@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ from prhea.config import PlannerConfig
 from prhea.planner import Planner
 from prhea.play import play_episode, replay_return
 from prhea.sim import make_env, make_forward_model
+
+PRETRAINED = Path(__file__).resolve().parents[1] / "src" / "prhea" / "pretrained"
 
 
 def run_cli(*args):
@@ -136,5 +139,8 @@ def test_pretrained_priors_ship_with_the_package():
     episode = json.loads(result.stdout)["episodes"][0]
     assert episode["length"] == 30  # a trained hopper does not fall in its first 30 steps
     assert episode["return"] > 30  # more than the healthy reward alone: it moves forward
-    missing = run_cli("play", "HalfCheetah-v5", "--algo", "prhea", "--checkpoint", "pretrained")
-    assert missing.returncode == 2 and "shipped: Ant-v5, Hopper-v5" in missing.stderr
+    # a MuJoCo task that no prior is made for: the error lists the ones that ship
+    missing = run_cli("play", "Reacher-v5", "--algo", "prhea", "--checkpoint", "pretrained")
+    shipped = sorted(p.stem for p in PRETRAINED.glob("*.npz"))
+    assert missing.returncode == 2, missing.stderr
+    assert f"no pretrained prior for Reacher-v5; shipped: {', '.join(shipped)}" in missing.stderr
