@@ -53,7 +53,9 @@ def run_cli(*args, timeout=600):
 
 
 def test_a_run_saved_in_the_old_config_format_resumes_as_if_uninterrupted(tmp_path):
-    assert TrainConfig(**OLD_FORMAT) == TrainConfig(**TINY)
+    # old runs recorded the paper's 1000-step episode limit itself; a new run's None means
+    # the env's own time limit, which is 1000 here too, so they train alike (below)
+    assert TrainConfig(**OLD_FORMAT) == TrainConfig(**TINY, max_episode_steps=1000)
     straight = Trainer.create(TrainConfig(**TINY), tmp_path / "straight", threads=1)
     straight.run()
     stopped = Trainer.create(TrainConfig(**TINY), tmp_path / "old", threads=1)
