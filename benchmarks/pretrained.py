@@ -56,7 +56,7 @@ def main() -> None:
         command += ["--threads", str(args.threads)]
     env_kwargs = config.get("env_kwargs", {})
     if env_kwargs:  # e.g. Humanoid's prior observes no contact forces
-        command += ["--env-kwargs", *(f"{k}:{v!r}" for k, v in env_kwargs.items())]
+        command += ["--env-kwargs", *checkpoint.env_kwargs_options(env_kwargs)]
     budget = int(config["budget"]) or checkpoint_budget(env_id)
     if args.played is not None:
         summary = json.loads(args.played.read_text())
@@ -145,7 +145,7 @@ def ship(args: argparse.Namespace, header: dict, arrays: dict, summary: dict) ->
     options = f" --value-target-tau {tau}" if tau is not None else ""
     env_kwargs = config.get("env_kwargs", {})
     if env_kwargs:
-        options += " --env-kwargs " + " ".join(f"{k}:{v!r}" for k, v in env_kwargs.items())
+        options += " --env-kwargs " + " ".join(checkpoint.env_kwargs_options(env_kwargs))
     note = (
         f"prhea train {env_id} --seed {config['seed']}{options} ({budget / 1e6:g}M simulator "
         f"steps); real play {summary['mean']} +- {summary['std']} over seeds "

@@ -133,15 +133,17 @@ def check_task(header: dict[str, Any], env_id: str, obs_dim: int, action_dim: in
         raise CheckpointError(f"checkpoint is for {header.get('env_id')!r}, not {env_id!r}")
     if (header.get("obs_dim"), header.get("action_dim")) != (obs_dim, action_dim):
         kwargs = trained_env_kwargs(header)
-        made_with = (
-            f"; it was made with --env-kwargs {' '.join(f'{k}:{v!r}' for k, v in kwargs.items())}"
-            if kwargs
-            else ""
-        )
+        options = " ".join(env_kwargs_options(kwargs))
+        made_with = f"; it was made with --env-kwargs {options}" if kwargs else ""
         raise CheckpointError(
             f"checkpoint has obs/action sizes {header.get('obs_dim')}/{header.get('action_dim')}"
             f", {env_id} has {obs_dim}/{action_dim}{made_with}"
         )
+
+
+def env_kwargs_options(kwargs: dict[str, Any]) -> list[str]:
+    """`gymnasium.make` keyword arguments as `--env-kwargs` takes them (KEY:VALUE)."""
+    return [f"{key}:{value!r}" for key, value in kwargs.items()]
 
 
 def trained_env_kwargs(header: dict[str, Any]) -> dict[str, Any]:
