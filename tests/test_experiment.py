@@ -58,6 +58,18 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     moved = run_cli("report", str(out), "--out", str(elsewhere), "--no-videos")
     assert moved.returncode == 0, moved.stderr
     assert (elsewhere / "tables.md").read_text() == table
+    # a grid stopped in a job's second episode: the report shows what that job played
+    from prhea.report import load_results, tables, unfinished_jobs
+
+    job = out / "Hopper-v5" / "prhea-h20" / "seed1"
+    first = json.loads((job / "episodes" / "episode0.json").read_text())["return"]
+    (job / "results.json").unlink()
+    (job / "episodes" / "episode1.json").unlink()
+    text = tables(load_results(out), unfinished=unfinished_jobs(out))
+    assert f"; 1 more job not finished (1 of 2 episodes so far: {first:.1f} +- 0.0) |" in text
+    (out / "Hopper-v5" / "prhea-h20" / "seed0" / "results.json").unlink()
+    text = tables(load_results(out), unfinished=unfinished_jobs(out))
+    assert "| not finished yet (2 jobs; 3 of 4 episodes so far: " in text
     for figure in ("scores.png", "budget.png", "curves.png", "reward_trace.png"):
         assert (elsewhere / figure).stat().st_size > 0
     assert (out / "curves.png").stat().st_size > 0

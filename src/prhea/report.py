@@ -102,15 +102,39 @@ def grid_order(experiment: Path) -> tuple[list[str], list[str]] | None:
 
 
 def unfinished_jobs(experiment: Path) -> list[dict]:
-    """The settings of the grid's jobs (its `grid.json`) that have no results yet."""
+    """The settings of the grid's jobs (its `grid.json`) that have no results yet, each with
+    the `episodes` it has finished so far (their summaries, in order)."""
     grid = load_grid_json(experiment)
     if grid is None:
         return []
     return [
-        job.settings()
+        {**job.settings(), "episodes_done": _episodes_done(experiment / job.key, job.episodes)}
         for job in jobs_of(grid)
         if not (experiment / job.key / "results.json").exists()
     ]
+
+
+def _episodes_done(folder: Path, episodes: int) -> list[dict]:
+    """The summaries of a job's finished evaluation episodes (`episodes/episodeI.json`, the
+    last file an episode writes), up to its first missing one."""
+    done = []
+    for i in range(episodes):
+        path = folder / "episodes" / f"episode{i}.json"
+        try:
+            done.append(json.loads(path.read_text()))
+        except (OSError, ValueError):
+            break
+    return done
+
+
+def _so_far(waiting: list[dict]) -> str:
+    """What a cell's unfinished jobs have played: '3 of 5 episodes so far: m +- s' ('' if
+    nothing)."""
+    done = [e["return"] for u in waiting for e in u.get("episodes_done", [])]
+    if not done:
+        return ""
+    total = sum(u["episodes"] for u in waiting)
+    return f"{len(done)} of {total} episodes so far: {np.mean(done):.1f} +- {np.std(done):.1f}"
 
 
 def paper_column(result: dict) -> str | None:
@@ -172,10 +196,21 @@ def tables(
 
     def cell(task: str, algo: str | None) -> str:
         runs = _runs(results, task, algo)
-        waiting = len(_runs(unfinished, task, algo))
+        pending = _runs(unfinished, task, algo)
+        waiting = len(pending)
+        so_far = _so_far(pending)
         if not runs:
-            return f"not finished yet ({_count(waiting, 'job')})" if waiting else _cell(runs)
-        return _cell(runs) + (f"; {_count(waiting, 'more job')} not finished" if waiting else "")
+            if not waiting:
+                return _cell(runs)
+            detail = _count(waiting, "job") + (f"; {so_far}" if so_far else "")
+            return f"not finished yet ({detail})"
+        if not waiting:
+            return _cell(runs)
+        return (
+            _cell(runs)
+            + f"; {_count(waiting, 'more job')} not finished"
+            + (f" ({so_far})" if so_far else "")
+        )
 
     sections = []
     for title, columns in PAPER_TABLES:
@@ -269,7 +304,9 @@ def budget_tables(
             setting = _settings(algo, (runs or _runs(unfinished, task, algo))[0])
             setting = setting.removeprefix(f"{algo}: ")
             if not runs:
-                rows.append((-math.inf, f"| {algo} | {setting} | not finished yet | - | - | - |"))
+                so_far = _so_far(_runs(unfinished, task, algo))
+                text = f"not finished yet ({so_far})" if so_far else "not finished yet"
+                rows.append((-math.inf, f"| {algo} | {setting} | {text} | - | - | - |"))
                 continue
             returns = _returns(runs)
             episodes = [e for r in runs for e in r["episodes"]]
