@@ -44,6 +44,11 @@ def run_cli(*args):
             "--seed",
         ),
         (["train", "Hopper-v5", "--budget", "1", "--seed", str(2**63)], "--seed"),
+        # options that only conflict together, refused before any work
+        (
+            ["train", "Hopper-v5", "--budget", "1", "--replay-start", "30000"],
+            "replay-start (30000) must be between 0 and the buffer size (20000)",
+        ),
         (["bench", "Hopper-v5", "--states", "1", "--seed", str(2**64)], "--seed"),
     ],
 )

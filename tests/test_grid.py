@@ -68,6 +68,16 @@ def write(tmp_path, text, name="grid.toml"):
         (HEAD + RHEA + "planner = { horizon = 5 }\n", "set horizon on the algorithm"),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { seed = 3 }\n", "job's own"),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { batch = 3 }\n", "unknown"),
+        (
+            HEAD
+            + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { checkpoint_every_cycles = 0 }\n",
+            "checkpoint-every-cycles must be >= 1",
+        ),
+        (
+            HEAD
+            + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { checkpoint_every_minutes = 0 }\n",
+            "checkpoint-every-minutes must be > 0",
+        ),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'ppo'\nhorizon = 5\n", "a ppo algorithm has none"),
         (HEAD + RHEA + RHEA, "algo name listed twice: r"),
         (HEAD + RHEA + "priority = 1.5\n", "priority must be an integer"),
@@ -269,6 +279,27 @@ def test_more_episodes_play_only_the_missing_ones(tmp_path):
     results = json.loads((out / "Hopper-v5/r/seed0/results.json").read_text())
     assert len(results["episodes"]) == 2 and first.stat().st_mtime_ns == stamp
     assert json.loads((out / "Hopper-v5/r/seed0/job.json").read_text())["episodes"] == 2
+
+
+def test_status_tells_what_a_rerun_of_an_edited_grid_would_do(tmp_path):
+    from prhea.experiment import grid_status
+
+    grid = HEAD + "max_steps = 3\n[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 3\n"
+    out = tmp_path / "exp"
+    run_experiment(load_grid(write(tmp_path, grid + "episodes = 1\n", "a.toml")), out)
+    lines = grid_status(load_grid(write(tmp_path, grid + "episodes = 1\n", "a.toml")), out)
+    assert lines[0].endswith("finished, episodes 1/1") and lines[-1] == "1 of 1 jobs finished"
+    # more episodes: the job has one to play, so it is not finished
+    lines = grid_status(load_grid(write(tmp_path, grid + "episodes = 2\n", "b.toml")), out)
+    assert "started, episodes 1/2" in lines[0]
+    assert lines[-1].startswith("0 of 1 jobs finished")
+    # another horizon: a run would refuse the job, and the status says so
+    edited = grid.replace("horizon = 3", "horizon = 4") + "episodes = 1\n"
+    lines = grid_status(load_grid(write(tmp_path, edited, "c.toml")), out)
+    assert lines[0].endswith(
+        "ran with other settings (horizon 3 -> 4): a run refuses it without --force"
+    )
+    assert lines[-1].startswith("0 of 1 jobs finished")
 
 
 def test_a_second_writer_is_refused_naming_the_holder(tmp_path):

@@ -11,7 +11,7 @@ import os
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
@@ -28,6 +28,9 @@ from prhea.config import (  # noqa: E402
 from prhea.optim import OPTIMIZERS, option_fields  # noqa: E402
 from prhea.optim.controls import INTERPOLATIONS  # noqa: E402
 from prhea.sim.backends import BACKENDS  # noqa: E402
+
+if TYPE_CHECKING:
+    from prhea.train import TrainConfig
 from prhea.sim.mujoco import MAX_THREADS, make_env  # noqa: E402
 
 SEED_MAX = 2**63 - 1  # seeds key JAX's generator and are saved as int64 (trajectories)
@@ -376,8 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument(
         "--replay-start",
         type=_at_least(0),
-        default=5_000,
-        help="replay start size V_start: learning and the value term begin here",
+        default=None,
+        help="replay start size V_start: learning and the value term begin here, at most "
+        "--buffer-size (default: 5000, or the buffer size if that is smaller)",
     )
     group.add_argument("--batch-size", type=_at_least(1), default=32, help="minibatch size")
     group.add_argument(
@@ -663,10 +667,37 @@ def _check_video_path(path: Path) -> None:
         pass
 
 
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    """The `TrainConfig` of a new `prhea train` run from its options."""
+    from prhea.train import TrainConfig
+
+    return TrainConfig(
+        env_id=args.env_id,
+        seed=args.seed,
+        budget=args.budget or 0,
+        env_kwargs=args.env_kwargs,
+        **_planner_fields(args),
+        buffer_size=args.buffer_size,
+        replay_start=(
+            min(5_000, args.buffer_size) if args.replay_start is None else args.replay_start
+        ),
+        batch_size=args.batch_size,
+        updates_per_cycle=args.updates_per_cycle,
+        learning_rate=args.learning_rate,
+        rms_decay=args.rms_decay,
+        rms_eps=args.rms_eps,
+        max_grad_norm=args.max_grad_norm,
+        max_episode_steps=args.max_episode_steps,
+        value_target_tau=args.value_target_tau,
+        checkpoint_every_cycles=args.checkpoint_every,
+        checkpoint_every_minutes=args.checkpoint_minutes,
+    )
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     import time
 
-    from prhea.train import TrainConfig, Trainer
+    from prhea.train import Trainer
 
     if args.resume is not None:
         _check_resume_options(args)
@@ -677,25 +708,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         # a clear error for an unknown id or keyword, before any output
         make_env(args.env_id, **args.env_kwargs).close()
         _planner_config(args)  # a clear error for bad planner options
-        config = TrainConfig(
-            env_id=args.env_id,
-            seed=args.seed,
-            budget=args.budget or 0,
-            env_kwargs=args.env_kwargs,
-            **_planner_fields(args),
-            buffer_size=args.buffer_size,
-            replay_start=min(args.replay_start, args.buffer_size),
-            batch_size=args.batch_size,
-            updates_per_cycle=args.updates_per_cycle,
-            learning_rate=args.learning_rate,
-            rms_decay=args.rms_decay,
-            rms_eps=args.rms_eps,
-            max_grad_norm=args.max_grad_norm,
-            max_episode_steps=args.max_episode_steps,
-            value_target_tau=args.value_target_tau,
-            checkpoint_every_cycles=args.checkpoint_every,
-            checkpoint_every_minutes=args.checkpoint_minutes,
-        )
+        try:
+            config = _train_config(args)
+        except ValueError as exc:  # settings that only conflict together
+            raise UsageError(str(exc)) from None
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = args.out or Path("runs") / f"{args.env_id}-prhea-{args.seed}-{stamp}"
         trainer = Trainer.create(config, out, args.threads, args.learner)

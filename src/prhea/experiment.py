@@ -228,9 +228,16 @@ def grid_status(
     rows = time_left.jobs_files()  # read once, so that all the lines agree
     _, left = time_left.work(rows)
     speed = time_left.recorded_speed(rows)
+    changed = changed_jobs(jobs, out)
     width = max(len(job.key) for job in jobs)
     lines, finished = [], 0
     for job, files, _ in rows:
+        if job.key in changed:
+            lines.append(
+                f"{job.key:<{width}}  ran with other settings ({', '.join(changed[job.key])}): "
+                "a run refuses it without --force"
+            )
+            continue
         finished += files.finished
         cost = time_left.costs[job.key]
         parts = ["finished" if files.finished else "started" if files.started else "not started"]

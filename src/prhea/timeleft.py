@@ -7,6 +7,7 @@ its progress bar and `--status`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -119,6 +120,14 @@ def read_job_files(folder: Path) -> JobFiles:
     )
 
 
+def _results_fit(job: Job, folder: Path, files: JobFiles) -> bool:
+    """Whether a job's results are all the grid asks of it now: as many episodes, and for
+    p-RHEA networks trained to its budget."""
+    if len(files.played) < job.episodes:
+        return False
+    return job.algo.kind != "prhea" or saved_budget(folder) in (None, job.budget)
+
+
 def training_progress(run_dir: Path) -> tuple[int, float]:
     """(simulator steps, wall seconds) of a training run's last whole progress row; zeros
     before its first."""
@@ -176,6 +185,9 @@ class TimeLeft:
         if job.key in self._finished:
             return self._finished[job.key]
         files = read_job_files(self.out / job.key)
+        if files.finished and not _results_fit(job, self.out / job.key, files):
+            # a rerun plays more episodes, or trains on to another budget, first
+            files = dataclasses.replace(files, finished=False)
         if files.finished:
             self._finished[job.key] = files
         return files

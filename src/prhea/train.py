@@ -125,11 +125,19 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.budget < 0:
             raise ValueError(f"budget must be >= 0, got {self.budget}")
-        for name in ("buffer_size", "batch_size", "updates_per_cycle", "max_episode_steps"):
+        for name in (
+            "buffer_size", "batch_size", "updates_per_cycle", "max_episode_steps",
+            "checkpoint_every_cycles",
+        ):  # fmt: skip
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"{name.replace('_', '-')} must be >= 1")
+        if not self.checkpoint_every_minutes > 0:  # also refuses NaN
+            raise ValueError("checkpoint-every-minutes must be > 0")
         if not 0 <= self.replay_start <= self.buffer_size:
-            raise ValueError("replay-start must be between 0 and the buffer size")
+            raise ValueError(
+                f"replay-start ({self.replay_start}) must be between 0 and the buffer size "
+                f"({self.buffer_size})"
+            )
         if self.value_target_tau is not None and not 0 < self.value_target_tau <= 1:
             raise ValueError(f"value-target-tau must be in (0, 1], got {self.value_target_tau}")
         self.planner_config()  # validates the planner settings
