@@ -44,6 +44,8 @@ def run_cli(*args):
             "--seed",
         ),
         (["train", "Hopper-v5", "--budget", "1", "--seed", str(2**63)], "--seed"),
+        # MuJoCo's human viewer aborts the process without a display; prhea renders itself
+        (["play", "Hopper-v5", "--env-kwargs", "render_mode:human"], "render_mode is not"),
         # options that only conflict together, refused before any work
         (
             ["train", "Hopper-v5", "--budget", "1", "--replay-start", "30000"],

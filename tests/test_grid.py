@@ -84,6 +84,10 @@ def write(tmp_path, text, name="grid.toml"):
         (HEAD + RHEA + "priority = { 'Ant-v5' = 1 }\n", "not one of its tasks"),
         (HEAD + RHEA + "episode_seed = -1\n", "episode_seed must be in [0, 2147483647]"),
         (HEAD + RHEA + "episode_seed = '100'\n", "episode_seed must be an integer"),
+        (
+            HEAD + "env_kwargs = { 'Hopper-v5' = { render_mode = 'human' } }\n" + RHEA,
+            "render_mode is not an env keyword prhea passes on",
+        ),
     ],
 )
 def test_bad_grids_are_refused(tmp_path, content, needle):

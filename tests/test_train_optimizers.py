@@ -104,6 +104,8 @@ def test_cli_trains_with_every_optimizer(tmp_path, options):
     [
         (["--temperature", "0.5"], "--temperature is an option of mppi, not of cmaes"),
         (["--optimizer", "icem", "--elites", "0"], "elites must be >= 1"),
+        # InvertedPendulum, H = 20: NP = 4 + floor(3 ln 20) = 12 samples a generation
+        (["--optimizer", "icem", "--elites", "12"], "elites (12) must be below the population"),
         (["--interpolation", "cubic"], "--interpolation needs --knots"),
         (["--knots", "30"], "knots must be between 1 and the horizon 20"),
         (["--optimizer", "mppi", "--temperature", "nan"], "--temperature"),

@@ -24,6 +24,7 @@ from prhea.config import (  # noqa: E402
     LearnerUnavailableError,
     MemoryBoundError,
     PlannerConfig,
+    PlannerSettingsError,
 )
 from prhea.optim import OPTIMIZERS, option_fields  # noqa: E402
 from prhea.optim.controls import INTERPOLATIONS  # noqa: E402
@@ -200,12 +201,20 @@ def _planner_fields(args: argparse.Namespace) -> dict:
     return {k: v for k, v in fields.items() if v is not None or k == "population_size"}
 
 
+RENDER_MODE_IS_OURS = (
+    "render_mode is not an env keyword prhea passes on: it renders offscreen itself "
+    "(play --video, prhea report)"
+)
+
+
 def _key_value(text: str) -> tuple[str, Any]:
     """KEY:VALUE, as RL Baselines3 Zoo spells env keyword arguments; VALUE is a Python
     literal (a number, True, (0.8, 2.0), 'text') or else the text itself (a path)."""
     key, sep, value = text.partition(":")
     if not sep or not key.isidentifier():
         raise argparse.ArgumentTypeError(f"expected KEY:VALUE, got {text!r}")
+    if key == "render_mode":
+        raise argparse.ArgumentTypeError(RENDER_MODE_IS_OURS)
     try:
         parsed = ast.literal_eval(value)
     except (ValueError, SyntaxError):
@@ -967,6 +976,7 @@ def main(argv: list[str] | None = None) -> int:
         UnsupportedEnvError,
         UsageError,
         MemoryBoundError,
+        PlannerSettingsError,
         CheckpointError,
         FileExistsError,
         NoRenderingError,

@@ -18,6 +18,11 @@ class LearnerUnavailableError(ValueError):
     so that the CLI can catch it without importing JAX)."""
 
 
+class PlannerSettingsError(ValueError):
+    """Planner settings that contradict the task's problem size, such as more iCEM elites
+    than samples (raised by `prhea.planner` before any work)."""
+
+
 class MemoryBoundError(ValueError):
     """Settings whose planning cycle would not fit in the machine's free memory (raised by
     `prhea.planner` before any work)."""

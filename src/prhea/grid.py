@@ -350,6 +350,11 @@ def load_grid(path: Path) -> Grid:
                 "env_kwargs must be a table of task -> table of keyword arguments, "
                 'e.g. env_kwargs = { "Hopper-v5" = { frame_skip = 5 } }'
             )
+        if "render_mode" in kwargs:
+            raise top.error(
+                f"env_kwargs of {task}: render_mode is not an env keyword prhea passes on: "
+                "it renders offscreen itself (prhea report's videos)"
+            )
     return Grid(name, tasks, algos, seeds, episodes, max_steps, env_kwargs)
 
 

@@ -21,7 +21,7 @@ from typing import Protocol
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from prhea.config import MemoryBoundError, PlannerConfig
+from prhea.config import MemoryBoundError, PlannerConfig, PlannerSettingsError
 from prhea.optim import OPTIMIZERS, Carry, Problem, make_optimizer, paper_population_size
 from prhea.optim.controls import Controls
 from prhea.sim import ForwardModel, Rollout, SimState
@@ -82,6 +82,12 @@ class Planner:
         self.population_size = config.population_size or paper_population_size(
             horizon * model.action_dim
         )
+        elites = config.optimizer_settings().get("elites")
+        if elites is not None and elites >= self.population_size:
+            raise PlannerSettingsError(
+                f"elites ({elites}) must be below the population size ({self.population_size} "
+                f"here): with as many elites as samples, {config.optimizer} selects nothing"
+            )
         # before anything of the sequence's size is allocated
         check_memory(
             config, model, (config.knots or horizon) * model.action_dim, self.population_size
