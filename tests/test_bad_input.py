@@ -64,6 +64,23 @@ def test_cli_bad_input_is_one_line_and_exit_2(args, needle):
     assert result.stdout == ""
 
 
+def test_a_checkpoint_with_non_finite_weights_is_refused_in_one_line(tmp_path):
+    from prhea import checkpoint
+
+    header, arrays = checkpoint.load(checkpoint.pretrained_path("Hopper-v5"))
+    arrays["params/value/w1"] = arrays["params/value/w1"].copy()
+    arrays["params/value/w1"][0, 0] = np.nan
+    header.pop("arrays", None)
+    checkpoint.save(tmp_path / "nan.npz", header, arrays)
+    result = run_cli(
+        "play", "Hopper-v5", "--algo", "prhea", "--checkpoint", str(tmp_path / "nan.npz"),
+        "--max-steps", "1",
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert "params/value/w1 holds NaN or infinite weights" in result.stderr
+
+
 def test_video_into_a_directory_is_refused_before_playing(tmp_path):
     (tmp_path / "x.mp4").mkdir()
     result = run_cli("play", "Hopper-v5", "--max-steps", "1", "--video", str(tmp_path / "x.mp4"))

@@ -79,6 +79,22 @@ def test_train_records_env_kwargs_and_resume_uses_them(tmp_path):
         "frame_skip:5", "--budget", "4000", "--no-progress",
     )  # fmt: skip
     assert same.returncode == 0, same.stderr  # the saved values, in another order
+    # p-RHEA plays in the env its networks were trained in, unless told otherwise
+    from prhea.config import PlannerConfig
+    from prhea.evaluate import PlannerAgent
+
+    agent = PlannerAgent("Hopper-v5", PlannerConfig(horizon=3, generations=2), out, threads=1)
+    try:
+        assert agent.env.unwrapped.frame_skip == 5
+    finally:
+        agent.close()
+    play = ["play", "Hopper-v5", "--algo", "prhea", "--checkpoint", str(out), "--max-steps", "1"]
+    played = run_cli(*play, "--horizon", "3", "--no-progress")
+    assert played.returncode == 0, played.stderr
+    assert "trained in (--env-kwargs frame_skip:5 healthy_z_range:[0.5, 2.0])" in played.stderr
+    other = run_cli(*play, "--horizon", "3", "--no-progress", "--env-kwargs", "frame_skip:4")
+    assert other.returncode == 0, other.stderr
+    assert "warning: the networks were trained with --env-kwargs frame_skip:5" in other.stderr
 
 
 def test_grid_env_kwargs_reach_the_jobs_and_their_trajectories(tmp_path):

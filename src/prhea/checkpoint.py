@@ -162,6 +162,11 @@ def params_from(arrays: dict[str, np.ndarray], obs_dim: int, action_dim: int) ->
             raise CheckpointError(f"checkpoint lacks {key}")
         if arrays[key].shape != shape:
             raise CheckpointError(f"{key} has shape {arrays[key].shape}, expected {shape}")
+        if not np.all(np.isfinite(arrays[key])):
+            raise CheckpointError(
+                f"{key} holds NaN or infinite weights: the networks had diverged when this "
+                "checkpoint was written"
+            )
         params[name] = arrays[key].astype(np.float32)
     return params
 
@@ -219,6 +224,14 @@ def load_params(path: Path | str, env_id: str, obs_dim: int, action_dim: int) ->
     header, arrays = load(path)
     check_task(header, env_id, obs_dim, action_dim)
     return params_from(arrays, obs_dim, action_dim)
+
+
+def trained_with(path: Path | str, env_id: str) -> dict[str, Any]:
+    """The env keyword arguments that the networks at `path` (as `load_params` takes it)
+    were trained with."""
+    if str(path) == PRETRAINED:
+        path = pretrained_path(env_id)
+    return trained_env_kwargs(load(path)[0])
 
 
 def rng_state(rng: np.random.Generator) -> dict[str, Any]:

@@ -586,6 +586,22 @@ def _progress(total: int | None, desc: str, disable: bool, **options):
     return tqdm(total=total, desc=desc, file=sys.stderr, disable=disable, leave=False, **options)
 
 
+def _say_env_kwargs(args: argparse.Namespace, used: dict[str, Any]) -> None:
+    """A line when p-RHEA plays in another env than the default one, or than the one its
+    networks were trained in."""
+    from prhea.checkpoint import env_kwargs_options, trained_with
+
+    trained = trained_with(args.checkpoint, args.env_id)
+    shown = " ".join(env_kwargs_options(trained)) or "none"
+    if not args.env_kwargs and trained:
+        _say(f"prhea: playing in the env the networks were trained in (--env-kwargs {shown})")
+    elif args.env_kwargs and used != trained:
+        _say(
+            f"prhea: warning: the networks were trained with --env-kwargs {shown}; this play "
+            f"uses {' '.join(env_kwargs_options(used))}"
+        )
+
+
 def cmd_play(args: argparse.Namespace) -> int:
     from prhea.evaluate import PlannerAgent
     from prhea.play import VideoRecorder, save_trajectory
@@ -607,8 +623,10 @@ def cmd_play(args: argparse.Namespace) -> int:
         args.checkpoint if args.algo == "prhea" else None,
         args.threads,
         render=args.video is not None,
-        env_kwargs=args.env_kwargs,
+        env_kwargs=args.env_kwargs or None,  # none given: p-RHEA's trained env
     )
+    if args.algo == "prhea":
+        _say_env_kwargs(args, agent.env_kwargs)
     max_steps = args.max_steps or agent.episode_limit
     episodes = []
     quiet = args.json or args.no_progress

@@ -33,7 +33,8 @@ PARTIAL_EVERY_S = 60.0  # how often a long evaluation episode saves itself
 class PlannerAgent:
     """RHEA (no `checkpoint`) or p-RHEA (the weights of a run, a checkpoint file, or
     "pretrained") on `gymnasium.make(env_id, **env_kwargs)`, with `config`'s planner;
-    `render` records frames."""
+    `render` records frames. `env_kwargs` None: p-RHEA plays in the env its networks were
+    trained in (the keyword arguments its checkpoint records), RHEA in the default env."""
 
     def __init__(
         self,
@@ -45,8 +46,10 @@ class PlannerAgent:
         backend: str = "auto",
         env_kwargs: dict | None = None,
     ) -> None:
-        from prhea.checkpoint import load_params
+        from prhea.checkpoint import load_params, trained_with
 
+        if env_kwargs is None and checkpoint is not None:
+            env_kwargs = trained_with(checkpoint, env_id)
         self.env_id, self.config = env_id, config
         self.env_kwargs = dict(env_kwargs or {})
         render_mode = {"render_mode": "rgb_array"} if render else {}
