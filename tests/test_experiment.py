@@ -45,6 +45,10 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     assert "Hopper-v5/prhea-h20/seed1  finished, training 0.03M/0.03M steps" in status.stdout
     report = run_cli("report", str(out))
     assert report.returncode == 0, report.stderr
+    assert "report: videos" in report.stderr and "2/2" in report.stderr  # its progress bar
+    typo = run_cli("report", str(out), "--trace-task", "Hopper", "--no-videos")
+    assert typo.returncode == 2 and len(typo.stderr.strip().splitlines()) == 1, typo.stderr
+    assert "--trace-task Hopper: no finished job" in typo.stderr
     table = (out / "tables.md").read_text()
     assert "| Hopper-v5 |" in table and "rhea-h20" in table and "prhea-h20" in table
     assert "285 +- 14" in table  # the paper's RHEA H=20 number, in Table I

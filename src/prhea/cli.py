@@ -507,11 +507,15 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("experiment", type=Path, help="an experiment directory")
     report.add_argument(
         "--trace-task",
-        default="Swimmer-v5",
-        help="task of reward_trace.png (Figure 3); the first task if the grid lacks it",
+        default=None,
+        help="task of reward_trace.png (Figure 3) (default: Swimmer-v5, as in the paper, or "
+        "the first task if the grid lacks it)",
     )
     report.add_argument(
         "--no-videos", action="store_true", help="skip the MP4s (they render offscreen)"
+    )
+    report.add_argument(
+        "--no-progress", action="store_true", help="hide the progress bar of the videos"
     )
     report.add_argument(
         "--out",
@@ -806,7 +810,23 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from prhea.report import write_report
 
-    for path in write_report(args.experiment, args.trace_task, not args.no_videos, args.out):
+    bar = None
+
+    def progress(done: int, total: int, name: str) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = _progress(total, "report: videos", args.no_progress, unit="video")
+        bar.set_postfix_str(name, refresh=False)
+        bar.update(done - bar.n)
+
+    try:
+        written = write_report(
+            args.experiment, args.trace_task, not args.no_videos, args.out, progress
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    for path in written:
         print(path)
     return 0
 

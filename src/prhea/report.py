@@ -7,6 +7,7 @@ import hashlib
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -602,16 +603,22 @@ def reward_trace(experiment: Path, results: list[dict], task: str, out: Path) ->
     return True
 
 
+Progress = Callable[[int, int, str], None]  # (done, total, what is being done)
 VIDEO_SOURCES = "sources.json"  # in the videos folder: each video's trajectory hash and size
 
 
 def videos(
-    experiment: Path, results: list[dict], out: Path, size: tuple[int, int] = (320, 240)
+    experiment: Path,
+    results: list[dict],
+    out: Path,
+    size: tuple[int, int] = (320, 240),
+    progress: Progress | None = None,
 ) -> list[Path]:
     """One MP4 per task and algorithm in `out`: its first evaluation episode, replayed from
     the saved actions (exact, so no planning) and rendered offscreen. A video already
     made from the same trajectory at the same size is kept (`VIDEO_SOURCES` records each
-    one's source), so that a rerun renders only the new ones."""
+    one's source), so that a rerun renders only the new ones. `progress(done, total,
+    name)` is told of each video as it is done."""
     import gymnasium as gym
 
     from prhea.play import VideoRecorder
@@ -623,12 +630,15 @@ def videos(
         sources = {}
     if not isinstance(sources, dict):
         sources = {}
-    written, seen = [], set()
+    firsts: dict[tuple[str, str], tuple[dict, Path]] = {}
     for r in results:
         path = _first_episode(experiment, r)
-        if (r["task"], r["algo"]) in seen or not path.exists():
-            continue
-        seen.add((r["task"], r["algo"]))
+        if (r["task"], r["algo"]) not in firsts and path.exists():
+            firsts[(r["task"], r["algo"])] = (r, path)
+    written = []
+    for r, path in firsts.values():
+        if progress is not None:
+            progress(len(written), len(firsts), f"{r['task']} {r['algo']}")
         target = out / f"{r['task']}-{r['algo']}.mp4"
         source = f"{hashlib.sha256(path.read_bytes()).hexdigest()} {size[0]}x{size[1]}"
         if target.exists() and sources.get(target.name) == source:
@@ -653,18 +663,29 @@ def videos(
         written.append(target)
         sources[target.name] = source
         atomic_write_bytes(sources_path, json.dumps(sources, indent=1, sort_keys=True).encode())
+    if progress is not None and firsts:
+        progress(len(written), len(firsts), "done")
     return written
 
 
 def write_report(
     experiment: Path,
-    trace_task: str = "Swimmer-v5",
+    trace_task: str | None = None,
     with_videos: bool = True,
     out: Path | None = None,
+    progress: Progress | None = None,
 ) -> list[Path]:
-    """Write the report of `experiment` into `out` (default: the experiment directory)."""
+    """Write the report of `experiment` into `out` (default: the experiment directory).
+    Figure 3 traces `trace_task` (None: Swimmer-v5, the paper's, or the first task of the
+    results if they lack it); `progress` is told of each video (see `videos`)."""
     experiment = Path(experiment)
     results = load_results(experiment)
+    tasks = list(dict.fromkeys(r["task"] for r in results))
+    if trace_task is not None and trace_task not in tasks:
+        raise ReportError(
+            f"--trace-task {trace_task}: no finished job of {experiment} played it "
+            f"(its tasks: {', '.join(tasks)})"
+        )
     out = experiment if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = [out / "tables.md"]
@@ -698,14 +719,14 @@ def write_report(
     written.append(out / "budget.png")
     if curves(experiment, results, out / "curves.png"):
         written.append(out / "curves.png")
-    task = trace_task if any(r["task"] == trace_task for r in results) else results[0]["task"]
+    task = trace_task or ("Swimmer-v5" if "Swimmer-v5" in tasks else tasks[0])
     if reward_trace(experiment, results, task, out / "reward_trace.png"):
         written.append(out / "reward_trace.png")
     if with_videos:
         from prhea.play import NoRenderingError
 
         try:
-            written += videos(experiment, results, out / "videos")
+            written += videos(experiment, results, out / "videos", progress=progress)
         except NoRenderingError as exc:
             print(f"prhea: videos skipped: {exc}", file=sys.stderr)
     return written
