@@ -46,6 +46,7 @@ def run_cli(*args):
         (["train", "Hopper-v5", "--budget", "1", "--seed", str(2**63)], "--seed"),
         # MuJoCo's human viewer aborts the process without a display; prhea renders itself
         (["play", "Hopper-v5", "--env-kwargs", "render_mode:human"], "render_mode is not"),
+        (["experiment", "examples/tiny.toml", "--status", "--force"], "--status runs nothing"),
         # options that only conflict together, refused before any work
         (
             ["train", "Hopper-v5", "--budget", "1", "--replay-start", "30000"],
@@ -79,6 +80,29 @@ def test_a_checkpoint_with_non_finite_weights_is_refused_in_one_line(tmp_path):
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert "params/value/w1 holds NaN or infinite weights" in result.stderr
+
+
+def test_bench_of_a_corrupt_training_run_names_the_run(tmp_path):
+    run = tmp_path / "run"
+    trained = run_cli(
+        "train", "InvertedPendulum-v5", "--budget", "2000", "--out", str(run), "--no-progress"
+    )
+    assert trained.returncode == 0, trained.stderr
+    data = (run / "checkpoint.npz").read_bytes()
+    (run / "checkpoint.npz").write_bytes(data[: len(data) // 2])
+    result = run_cli("bench", "InvertedPendulum-v5", "--training", str(run), "--cycles", "2")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    # the last line, after the progress bar that it closes
+    last = result.stderr.strip().splitlines()[-1]
+    assert f"{run / 'checkpoint.npz'} is truncated or corrupt" in last
+
+
+def test_a_pickled_npz_is_named_as_such_and_never_loaded(tmp_path):
+    from prhea import checkpoint
+
+    np.savez(tmp_path / "pickled.npz", header=np.array([{"format": "x"}], dtype=object))
+    with pytest.raises(checkpoint.CheckpointError, match="holds pickled objects, which prhea"):
+        checkpoint.load(tmp_path / "pickled.npz")
 
 
 def test_video_into_a_directory_is_refused_before_playing(tmp_path):
@@ -190,8 +214,13 @@ def test_a_prior_made_with_env_kwargs_names_them_when_the_env_does_not_fit(tmp_p
     path = tmp_path / "prior.npz"
     checkpoint.save_weights(path, "Hopper-v5", 12, 3, params, "test", env_kwargs=kwargs)
     play = ["play", "Hopper-v5", "--algo", "prhea", "--checkpoint", str(path), "--max-steps", "1"]
-    result = run_cli(*play)
+    # another env than the prior's: refused, naming the prior's
+    result = run_cli(*play, "--env-kwargs", "frame_skip:4")
     assert result.returncode == 2, result.stderr
     assert "--env-kwargs exclude_current_positions_from_observation:False" in result.stderr
     fitted = run_cli(*play, "--env-kwargs", "exclude_current_positions_from_observation:False")
     assert fitted.returncode == 0, fitted.stderr
+    # none given: the prior's own
+    own = run_cli(*play)
+    assert own.returncode == 0, own.stderr
+    assert "playing in the env the networks were trained in" in own.stderr

@@ -165,6 +165,16 @@ def test_a_local_ray_runs_its_tasks_at_the_users_priority():
         ray.shutdown()
 
 
+def test_a_ray_address_that_nothing_answers_is_refused_in_one_line(tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "out"
+    grid = str(EXAMPLES / "tiny.toml")
+    result = run_cli("experiment", grid, "--out", str(out), "--ray", "127.0.0.1:1", "--no-progress")
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert "--ray 127.0.0.1:1: no Ray cluster answers there" in result.stderr
+
+
 @pytest.mark.parametrize("ray_address", [None, "local"])
 def test_a_failing_job_does_not_stop_the_others(tmp_path, ray_address):
     if ray_address is not None:

@@ -79,6 +79,10 @@ def write(tmp_path, text, name="grid.toml"):
             "checkpoint-every-minutes must be > 0",
         ),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'ppo'\nhorizon = 5\n", "a ppo algorithm has none"),
+        (
+            HEAD + "[[algos]]\nname = 'p'\nalgo = 'ppo'\ntrain = { batch_size = 8 }\n",
+            "train is a p-RHEA training setting; a ppo algorithm has none",
+        ),
         (HEAD + RHEA + RHEA, "algo name listed twice: r"),
         (HEAD + RHEA + "priority = 1.5\n", "priority must be an integer"),
         (HEAD + RHEA + "priority = { 'Ant-v5' = 1 }\n", "not one of its tasks"),

@@ -267,6 +267,7 @@ def run_training_bench(
 
     The first cycle is a warm-up and not timed; checkpoint writes (every 5 minutes in a real
     run, well under 1% of its time) are left out of the copy."""
+    from prhea.checkpoint import CheckpointError
     from prhea.train import Trainer
 
     run_dir = Path(run_dir)
@@ -281,7 +282,10 @@ def run_training_bench(
         saved = json.loads(config_path.read_text())
         saved["config"].update(checkpoint_every_cycles=10**9, checkpoint_every_minutes=1e9)
         config_path.write_text(json.dumps(saved))
-        trainer = Trainer.resume(copy, threads, budget=2**62)
+        try:
+            trainer = Trainer.resume(copy, threads, budget=2**62)
+        except CheckpointError as exc:  # name the user's run, not this copy of it
+            raise CheckpointError(str(exc).replace(str(copy), str(run_dir))) from None
         model, planner = trainer.model, trainer.planner
         raw = RawMujoco(model.model, model.frame_skip, model.threads)
         rng = np.random.default_rng(seed)

@@ -105,6 +105,10 @@ def load(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         with np.load(path, allow_pickle=False) as f:
             arrays = {name: f[name] for name in f.files}
     except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+        if "allow_pickle" in str(exc):
+            raise CheckpointError(
+                f"{path} holds pickled objects, which prhea never loads: not a prhea checkpoint"
+            ) from None
         raise CheckpointError(f"{path} is truncated or corrupt ({exc})") from None
     if "header" not in arrays:
         raise CheckpointError(f"{path} has no header: not a prhea checkpoint")

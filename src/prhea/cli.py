@@ -777,6 +777,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_experiment(args: argparse.Namespace) -> int:
     from prhea.experiment import duration_text, jobs_of, load_grid, run_experiment, select_jobs
 
+    if args.status and (args.force or args.ray is not None):
+        raise UsageError(f"--status runs nothing: drop {'--force' if args.force else '--ray'}")
     grid = load_grid(args.grid)
     for task in grid.tasks:
         make_env(task, **grid.env_kwargs.get(task, {})).close()  # bad ids fail here, first

@@ -25,6 +25,7 @@ import multiprocessing
 import os
 import shutil
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -562,7 +563,24 @@ def _init_ray(ray: Any, address: str) -> None:
             _system_config={"worker_niceness": 0},
         )
     else:
+        _check_reachable(address)
         ray.init(address=address, log_to_driver=False)
+
+
+def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
+    """Refuse a HOST:PORT (or ray://HOST:PORT) that nothing listens on, which Ray itself
+    would retry for minutes; "auto" and other forms are left to Ray."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ExperimentError(
+            f"--ray {address}: no Ray cluster answers there ({exc.strerror or exc}); start "
+            "one with `ray start --head`, or give --ray without an address to run on this "
+            "machine"
+        ) from None
 
 
 def _run_on_ray(

@@ -376,7 +376,8 @@ def _load_algo(path: Path, index: int, raw: Any, grid_tasks: tuple[str, ...]) ->
     if kind == "ppo":
         for key in ("horizon", "generations", "planner", "train"):
             if r.has(key):
-                raise r.error(f"{key} is a planner setting; a ppo algorithm has none")
+                what = "a p-RHEA training" if key == "train" else "a planner"
+                raise r.error(f"{key} is {what} setting; a ppo algorithm has none")
     elif kind == "rhea" and (r.has("budget") or r.has("train")):
         raise r.error("rhea does not train: budget and train are for prhea and ppo")
     horizon = r.integer("horizon", 20, 1)
