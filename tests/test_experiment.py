@@ -291,7 +291,9 @@ def test_time_left_from_the_jobs_files(tmp_path):
         json.dumps({"episodes": [{"sim_steps": 300, "wall_s": 20.0}] * 3})
     )
     assert time_left.seconds(slots=2) == pytest.approx(600 / (1200 / 70))
-    (tmp_path / jobs[0].key / "results.json").write_text(json.dumps({"episodes": []}))
+    (tmp_path / jobs[0].key / "results.json").write_text(
+        json.dumps({"episodes": [{"sim_steps": 300, "wall_s": 10.0}] * 3})
+    )
     assert time_left.seconds(slots=2) == 0.0  # all finished
 
 
@@ -525,11 +527,12 @@ def test_status_says_where_each_job_stands(tmp_path):
 def test_status_of_a_training_job(tmp_path):
     from prhea.experiment import Algo, Grid, grid_status
 
-    algo = Algo("p", "prhea", horizon=5, generations=2, budget={"Hopper-v5": 30_000})
+    algo = Algo("p", "prhea", horizon=5, generations=2)  # the paper's budget, 10M
     grid = Grid("g", ("Hopper-v5",), (algo,), (0,), episodes=3, max_steps=10)
     run = tmp_path / "Hopper-v5" / "p" / "seed0" / "train"
     run.mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"config": {"env_id": "Hopper-v5", "budget": 0}}))
+    config = {"env_id": "Hopper-v5", "seed": 0, "budget": 0}
+    (run / "config.json").write_text(json.dumps({"config": config}))
     # begun, no training episode finished yet; the run saved the paper's budget (0), 10M
     assert grid_status(grid, tmp_path)[0] == (
         "Hopper-v5/p/seed0  started, training 0M/10M steps, episodes 0/3"

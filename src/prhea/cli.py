@@ -29,10 +29,10 @@ from prhea.config import (  # noqa: E402
 from prhea.optim import OPTIMIZERS, option_fields  # noqa: E402
 from prhea.optim.controls import INTERPOLATIONS  # noqa: E402
 from prhea.sim.backends import BACKENDS  # noqa: E402
+from prhea.sim.mujoco import MAX_THREADS, make_env  # noqa: E402
 
 if TYPE_CHECKING:
     from prhea.train import TrainConfig
-from prhea.sim.mujoco import MAX_THREADS, make_env  # noqa: E402
 
 SEED_MAX = 2**63 - 1  # seeds key JAX's generator and are saved as int64 (trajectories)
 VIDEO_SUFFIX = ".mp4"  # the container VideoRecorder writes
@@ -590,12 +590,11 @@ def _progress(total: int | None, desc: str, disable: bool, **options):
     return tqdm(total=total, desc=desc, file=sys.stderr, disable=disable, leave=False, **options)
 
 
-def _say_env_kwargs(args: argparse.Namespace, used: dict[str, Any]) -> None:
-    """A line when p-RHEA plays in another env than the default one, or than the one its
-    networks were trained in."""
-    from prhea.checkpoint import env_kwargs_options, trained_with
+def _say_env_kwargs(args: argparse.Namespace, used: dict[str, Any], trained: dict) -> None:
+    """A line when p-RHEA plays in the env its networks were trained in because no
+    --env-kwargs were given, or in another env than that one."""
+    from prhea.checkpoint import env_kwargs_options
 
-    trained = trained_with(args.checkpoint, args.env_id)
     shown = " ".join(env_kwargs_options(trained)) or "none"
     if not args.env_kwargs and trained:
         _say(f"prhea: playing in the env the networks were trained in (--env-kwargs {shown})")
@@ -630,7 +629,7 @@ def cmd_play(args: argparse.Namespace) -> int:
         env_kwargs=args.env_kwargs or None,  # none given: p-RHEA's trained env
     )
     if args.algo == "prhea":
-        _say_env_kwargs(args, agent.env_kwargs)
+        _say_env_kwargs(args, agent.env_kwargs, agent.trained_env_kwargs)
     max_steps = args.max_steps or agent.episode_limit
     episodes = []
     quiet = args.json or args.no_progress

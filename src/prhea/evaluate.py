@@ -48,8 +48,10 @@ class PlannerAgent:
     ) -> None:
         from prhea.checkpoint import load_params, trained_with
 
-        if env_kwargs is None and checkpoint is not None:
-            env_kwargs = trained_with(checkpoint, env_id)
+        # the env keyword arguments the networks were trained with, which None plays in
+        self.trained_env_kwargs = trained_with(checkpoint, env_id) if checkpoint else {}
+        if env_kwargs is None:
+            env_kwargs = self.trained_env_kwargs
         self.env_id, self.config = env_id, config
         self.env_kwargs = dict(env_kwargs or {})
         render_mode = {"render_mode": "rgb_array"} if render else {}

@@ -104,7 +104,7 @@ def grid_order(experiment: Path) -> tuple[list[str], list[str]] | None:
 
 def unfinished_jobs(experiment: Path) -> list[dict]:
     """The settings of the grid's jobs (its `grid.json`) that have no results yet, each with
-    the `episodes` it has finished so far (their summaries, in order)."""
+    `episodes_done`: the summaries of the evaluation episodes it has finished so far."""
     grid = load_grid_json(experiment)
     if grid is None:
         return []
