@@ -89,9 +89,15 @@ def test_train_records_env_kwargs_and_resume_uses_them(tmp_path):
     finally:
         agent.close()
     play = ["play", "Hopper-v5", "--algo", "prhea", "--checkpoint", str(out), "--max-steps", "1"]
-    played = run_cli(*play, "--horizon", "3", "--no-progress")
+    saved = tmp_path / "trajectories"
+    played = run_cli(*play, "--horizon", "3", "--json", "--save-trajectories", str(saved))
     assert played.returncode == 0, played.stderr
     assert "trained in (--env-kwargs frame_skip:5 healthy_z_range:[0.5, 2.0])" in played.stderr
+    # the trajectory and the result record the env it played in, and replay in it
+    assert json.loads(played.stdout)["env_kwargs"] == config["env_kwargs"]
+    (path,) = saved.glob("*.npz")
+    replayed, recorded = replay_return(path)
+    assert replayed == pytest.approx(recorded, abs=1e-9)
     other = run_cli(*play, "--horizon", "3", "--no-progress", "--env-kwargs", "frame_skip:4")
     assert other.returncode == 0, other.stderr
     assert "warning: the networks were trained with --env-kwargs frame_skip:5" in other.stderr

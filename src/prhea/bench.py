@@ -146,6 +146,7 @@ def run_bench(
     of `gymnasium.make`. The episode is set up as `prhea play` sets it up
     (`evaluate.PlannerAgent`)."""
     config = PlannerConfig(horizon=horizon, generations=generations, **(planner_options or {}))
+    env_kwargs = dict(env_kwargs or {})  # the same env for the planner and the loop below
     agent = PlannerAgent(
         env_id, config, checkpoint, threads, backend=backend, env_kwargs=env_kwargs
     )
@@ -153,7 +154,7 @@ def run_bench(
     planner = agent.planner(np.random.default_rng(seed))
     prior = planner.prior
     raw = RawMujoco(model.model, model.frame_skip, model.threads)
-    loop_env = gym.make(env_id, **(env_kwargs or {}))
+    loop_env = gym.make(env_id, **env_kwargs)
     loop_env.reset(seed=seed)
     rng = np.random.default_rng(seed + 1)
     shape = (planner.population_size, horizon, model.action_dim)

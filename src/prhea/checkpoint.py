@@ -232,10 +232,16 @@ def load_params(path: Path | str, env_id: str, obs_dim: int, action_dim: int) ->
 
 def trained_with(path: Path | str, env_id: str) -> dict[str, Any]:
     """The env keyword arguments that the networks at `path` (as `load_params` takes it)
-    were trained with."""
+    were trained with, for a checkpoint of `env_id` (render_mode, which older runs may
+    record, is left out: the player sets it)."""
     if str(path) == PRETRAINED:
         path = pretrained_path(env_id)
-    return trained_env_kwargs(load(path)[0])
+    header, _ = load(path)
+    if header.get("env_id") != env_id:
+        raise CheckpointError(f"checkpoint is for {header.get('env_id')!r}, not {env_id!r}")
+    kwargs = trained_env_kwargs(header)
+    kwargs.pop("render_mode", None)
+    return kwargs
 
 
 def rng_state(rng: np.random.Generator) -> dict[str, Any]:

@@ -652,7 +652,7 @@ def cmd_play(args: argparse.Namespace) -> int:
             episodes.append(episode)
             if args.save_trajectories is not None:
                 path = args.save_trajectories / f"{args.env_id}-{args.algo}-seed{seed}.npz"
-                save_trajectory(path, args.env_id, episode, args.env_kwargs)
+                save_trajectory(path, args.env_id, episode, agent.env_kwargs)
             if not quiet:
                 print(
                     f"episode {i + 1}: seed {seed}, return {episode.score:.2f}, "
@@ -674,8 +674,8 @@ def cmd_play(args: argparse.Namespace) -> int:
         "mean": float(scores.mean()),
         "std": float(scores.std()),
     }
-    if args.env_kwargs:
-        result["env_kwargs"] = args.env_kwargs
+    if agent.env_kwargs:
+        result["env_kwargs"] = agent.env_kwargs
     if args.json:
         print(json.dumps(result))
     else:

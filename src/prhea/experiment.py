@@ -408,6 +408,8 @@ def run_experiment(
     `progress(done, running, total, seconds_left)` is called as jobs start and finish, and
     every `PROGRESS_EVERY_S` between (`TimeLeft` estimates the time left)."""
     jobs = select_jobs(jobs_of(grid), only)
+    if ray_address not in (None, "local"):
+        _check_reachable(ray_address)  # before any job directory is touched
     with locked(out, "experiment directory"):
         return _run_experiment_locked(grid, jobs, out, workers, progress, ray_address, force)
 
@@ -563,7 +565,6 @@ def _init_ray(ray: Any, address: str) -> None:
             _system_config={"worker_niceness": 0},
         )
     else:
-        _check_reachable(address)
         ray.init(address=address, log_to_driver=False)
 
 

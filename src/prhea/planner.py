@@ -82,12 +82,6 @@ class Planner:
         self.population_size = config.population_size or paper_population_size(
             horizon * model.action_dim
         )
-        elites = config.optimizer_settings().get("elites")
-        if elites is not None and elites >= self.population_size:
-            raise PlannerSettingsError(
-                f"elites ({elites}) must be below the population size ({self.population_size} "
-                f"here): with as many elites as samples, {config.optimizer} selects nothing"
-            )
         # before anything of the sequence's size is allocated
         check_memory(
             config, model, (config.knots or horizon) * model.action_dim, self.population_size
@@ -97,6 +91,12 @@ class Planner:
         )
         self.dim = self.controls.dim
         self.optimizer = make_optimizer(config.optimizer, **config.optimizer_settings())
+        elites = getattr(self.optimizer.config, "elites", None)  # its default too
+        if elites is not None and elites >= self.population_size:
+            raise PlannerSettingsError(
+                f"elites ({elites}) must be below the population size ({self.population_size} "
+                f"here): with as many elites as samples, {config.optimizer} selects nothing"
+            )
         self.problem = Problem(
             self.controls.low,
             self.controls.high,
