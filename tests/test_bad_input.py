@@ -47,6 +47,11 @@ def run_cli(*args):
         # MuJoCo's human viewer aborts the process without a display; prhea renders itself
         (["play", "Hopper-v5", "--env-kwargs", "render_mode:human"], "render_mode is not"),
         (["experiment", "examples/tiny.toml", "--status", "--force"], "--status runs nothing"),
+        # iCEM's default of 4 elites, as many as the samples asked for
+        (
+            ["play", "InvertedPendulum-v5", "--optimizer", "icem", "--population-size", "4"],
+            "elites (4) must be below the population size (4 here)",
+        ),
         # options that only conflict together, refused before any work
         (
             ["train", "Hopper-v5", "--budget", "1", "--replay-start", "30000"],

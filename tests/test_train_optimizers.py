@@ -106,8 +106,6 @@ def test_cli_trains_with_every_optimizer(tmp_path, options):
         (["--optimizer", "icem", "--elites", "0"], "elites must be >= 1"),
         # InvertedPendulum, H = 20: NP = 4 + floor(3 ln 20) = 12 samples a generation
         (["--optimizer", "icem", "--elites", "12"], "elites (12) must be below the population"),
-        # iCEM's default of 4 elites counts too
-        (["--optimizer", "icem", "--population-size", "4"], "elites (4) must be below the"),
         (["--interpolation", "cubic"], "--interpolation needs --knots"),
         (["--knots", "30"], "knots must be between 1 and the horizon 20"),
         (["--optimizer", "mppi", "--temperature", "nan"], "--temperature"),
