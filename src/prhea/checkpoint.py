@@ -133,8 +133,7 @@ def load(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
 
 def check_task(header: dict[str, Any], env_id: str, obs_dim: int, action_dim: int) -> None:
     """Reject a checkpoint made for another task or with other network sizes."""
-    if header.get("env_id") != env_id:
-        raise CheckpointError(f"checkpoint is for {header.get('env_id')!r}, not {env_id!r}")
+    _check_env_id(header, env_id)
     if (header.get("obs_dim"), header.get("action_dim")) != (obs_dim, action_dim):
         kwargs = trained_env_kwargs(header)
         options = " ".join(env_kwargs_options(kwargs))
@@ -145,16 +144,25 @@ def check_task(header: dict[str, Any], env_id: str, obs_dim: int, action_dim: in
         )
 
 
+def _check_env_id(header: dict[str, Any], env_id: str) -> None:
+    if header.get("env_id") != env_id:
+        raise CheckpointError(f"checkpoint is for {header.get('env_id')!r}, not {env_id!r}")
+
+
 def env_kwargs_options(kwargs: dict[str, Any]) -> list[str]:
     """`gymnasium.make` keyword arguments as `--env-kwargs` takes them (KEY:VALUE)."""
     return [f"{key}:{value!r}" for key, value in kwargs.items()]
 
 
 def trained_env_kwargs(header: dict[str, Any]) -> dict[str, Any]:
-    """The `gymnasium.make` keyword arguments a checkpoint's networks were trained with."""
+    """The `gymnasium.make` keyword arguments a checkpoint's networks were trained with
+    (render_mode, which older runs may record, is left out: the player sets it)."""
     if "env_kwargs" in header:  # weights
-        return dict(header["env_kwargs"])
-    return dict(header.get("config", {}).get("env_kwargs", {}))
+        kwargs = dict(header["env_kwargs"])
+    else:
+        kwargs = dict(header.get("config", {}).get("env_kwargs", {}))
+    kwargs.pop("render_mode", None)
+    return kwargs
 
 
 def params_from(arrays: dict[str, np.ndarray], obs_dim: int, action_dim: int) -> dict:
@@ -223,25 +231,19 @@ def pretrained_path(env_id: str) -> Path:
 def load_params(path: Path | str, env_id: str, obs_dim: int, action_dim: int) -> dict:
     """Network weights from any prhea checkpoint (training or weights) for `env_id`;
     `path` "pretrained" means the weights shipped with prhea."""
-    if str(path) == PRETRAINED:
-        path = pretrained_path(env_id)
-    header, arrays = load(path)
+    header, arrays = load_for(path, env_id)
     check_task(header, env_id, obs_dim, action_dim)
     return params_from(arrays, obs_dim, action_dim)
 
 
-def trained_with(path: Path | str, env_id: str) -> dict[str, Any]:
-    """The env keyword arguments that the networks at `path` (as `load_params` takes it)
-    were trained with, for a checkpoint of `env_id` (render_mode, which older runs may
-    record, is left out: the player sets it)."""
+def load_for(path: Path | str, env_id: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """A checkpoint of `env_id` (`path` as `load_params` takes it): its header and arrays,
+    before the env is made (its network sizes are checked by `check_task` then)."""
     if str(path) == PRETRAINED:
         path = pretrained_path(env_id)
-    header, _ = load(path)
-    if header.get("env_id") != env_id:
-        raise CheckpointError(f"checkpoint is for {header.get('env_id')!r}, not {env_id!r}")
-    kwargs = trained_env_kwargs(header)
-    kwargs.pop("render_mode", None)
-    return kwargs
+    header, arrays = load(path)
+    _check_env_id(header, env_id)
+    return header, arrays
 
 
 def rng_state(rng: np.random.Generator) -> dict[str, Any]:

@@ -46,10 +46,12 @@ class PlannerAgent:
         backend: str = "auto",
         env_kwargs: dict | None = None,
     ) -> None:
-        from prhea.checkpoint import load_params, trained_with
+        from prhea.checkpoint import check_task, load_for, params_from, trained_env_kwargs
 
-        # the env keyword arguments the networks were trained with, which None plays in
-        self.trained_env_kwargs = trained_with(checkpoint, env_id) if checkpoint else {}
+        # read once: the env keyword arguments the networks were trained with, which None
+        # plays in, are needed before the env is made, the weights after
+        saved = load_for(checkpoint, env_id) if checkpoint is not None else None
+        self.trained_env_kwargs = trained_env_kwargs(saved[0]) if saved else {}
         if env_kwargs is None:
             env_kwargs = self.trained_env_kwargs
         self.env_id, self.config = env_id, config
@@ -63,10 +65,10 @@ class PlannerAgent:
             raise
         self.params = None
         try:
-            if checkpoint is not None:
-                self.params = load_params(
-                    checkpoint, env_id, self.model.obs_dim, self.model.action_dim
-                )
+            if saved is not None:
+                header, arrays = saved
+                check_task(header, env_id, self.model.obs_dim, self.model.action_dim)
+                self.params = params_from(arrays, self.model.obs_dim, self.model.action_dim)
             # the planner refuses settings that would not fit in memory, before any work
             self.population_size = self.planner(np.random.default_rng(0)).population_size
         except BaseException:
