@@ -229,3 +229,59 @@ def test_a_prior_made_with_env_kwargs_names_them_when_the_env_does_not_fit(tmp_p
     own = run_cli(*play)
     assert own.returncode == 0, own.stderr
     assert "playing in the env the networks were trained in" in own.stderr
+
+
+def test_an_experiment_and_a_training_run_never_share_a_directory(tmp_path):
+    run = tmp_path / "run"
+    trained = run_cli(
+        "train", "InvertedPendulum-v5", "--budget", "200", "--out", str(run), "--no-progress"
+    )
+    assert trained.returncode == 0, trained.stderr
+    before = sorted(p.name for p in run.iterdir())
+    for out, needle in [
+        (run, f"--out {run} is a training run"),
+        (run / "sub", f"--out {run / 'sub'} lies inside {run}, which is a training run"),
+    ]:
+        for extra in ([], ["--status"]):
+            result = run_cli("experiment", "examples/tiny.toml", "--out", str(out), *extra)
+            assert result.returncode == 2 and "Traceback" not in result.stderr
+            assert result.stderr.strip().splitlines() == [
+                f"prhea: error: {needle}; give the experiment a directory of its own"
+            ]
+    assert sorted(p.name for p in run.iterdir()) == before and not (run / "sub").exists()
+    # nor does a training run go into an experiment directory
+    (tmp_path / "exp").mkdir()
+    (tmp_path / "exp" / "grid.json").write_text("{}")
+    exp = str(tmp_path / "exp")
+    result = run_cli("train", "InvertedPendulum-v5", "--budget", "200", "--out", exp)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert f"{tmp_path / 'exp'} is an experiment directory" in result.stderr
+    assert sorted(p.name for p in (tmp_path / "exp").iterdir()) == ["grid.json"]
+
+
+@pytest.mark.parametrize("table", ["planner", "train"])
+def test_a_grid_whose_elites_fill_a_tasks_population_is_refused_before_any_job(tmp_path, table):
+    # H = 5: Hopper's NP is 12 (D = 15), InvertedPendulum's 8 (D = 5); 10 elites fit only
+    # Hopper's. In `train`, only p-RHEA's training planner has them.
+    grid = tmp_path / "g.toml"
+    algos = "algo = 'prhea'\nbudget = 1000\n" + (
+        "planner = { optimizer = 'icem', elites = 10 }\n"
+        if table == "planner"
+        else "train = { optimizer = 'icem', elites = 10, horizon = 5 }\n"
+    )
+    grid.write_text(
+        "name = 'g'\ntasks = ['Hopper-v5', 'InvertedPendulum-v5']\nseeds = [0]\nepisodes = 1\n"
+        f"[[algos]]\nname = 'p'\nhorizon = 5\ngenerations = 2\n{algos}"
+    )
+    for extra in ([], ["--status"]):
+        result = run_cli("experiment", str(grid), "--out", str(tmp_path / "exp"), *extra)
+        assert result.returncode == 2 and "Traceback" not in result.stderr
+        assert result.stderr.strip().splitlines() == [
+            "prhea: error: InvertedPendulum-v5/p/seed0: elites (10) must be below the "
+            "population size (8 here): with as many elites as samples, icem selects nothing"
+        ]
+    assert not (tmp_path / "exp").exists()
+    hopper = run_cli(
+        "experiment", str(grid), "--out", str(tmp_path / "exp"), "--status", "--only", "Hopper*"
+    )
+    assert hopper.returncode == 0, hopper.stderr

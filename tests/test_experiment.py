@@ -234,7 +234,7 @@ def test_an_interrupted_job_replays_only_its_unfinished_episodes(tmp_path, monke
     assert [e["return"] for e in again["episodes"]] == [e["return"] for e in first["episodes"]]
 
 
-def test_job_cost_bounds_the_simulator_steps_of_a_job(tmp_path):
+def test_job_cost_bounds_the_simulator_steps_of_a_job():
     from prhea.experiment import Algo, Job, job_cost
 
     # Hopper: D = 5 x 3 = 15, NP = 4 + floor(3 ln 15) = 12; an episode is 10 x 2 x 12 x 5
@@ -244,10 +244,6 @@ def test_job_cost_bounds_the_simulator_steps_of_a_job(tmp_path):
     assert job_cost(Job("Hopper-v5", algo, 0, 3, 10)).training == 30_000
     # a task the grid gives no budget gets the paper's
     assert job_cost(Job("Swimmer-v5", algo, 0, 1, 10)).training == 50_000_000
-    # once the job has a training run, its saved budget counts: a resumed run keeps it
-    (tmp_path / "train").mkdir()
-    (tmp_path / "train" / "config.json").write_text(json.dumps({"config": {"budget": 40_000}}))
-    assert job_cost(Job("Hopper-v5", algo, 0, 3, 10), tmp_path).training == 40_000
 
 
 def test_training_progress_ignores_a_row_being_written(tmp_path):
@@ -547,3 +543,30 @@ def test_status_of_a_training_job(tmp_path):
     # 7.5M steps left at the 2.5M per 100 s recorded: 300 s, plus the episodes' bound
     assert line.startswith("Hopper-v5/p/seed0  started, training 2.5M/10M steps, episodes 0/3")
     assert line.endswith("left about 5 min")
+
+
+def test_status_of_a_finished_training_given_a_larger_budget(tmp_path):
+    from prhea.experiment import Algo, Grid, grid_status
+
+    def grid(budget):
+        algo = Algo("p", "prhea", horizon=5, generations=2, budget={"Hopper-v5": budget})
+        return Grid("g", ("Hopper-v5",), (algo,), (0,), episodes=2, max_steps=10)
+
+    job = tmp_path / "Hopper-v5" / "p" / "seed0"
+    (job / "train").mkdir(parents=True)
+    config = {"env_id": "Hopper-v5", "seed": 0, "budget": 1_000_000}
+    (job / "train" / "config.json").write_text(json.dumps({"config": config}))
+    (job / "train" / "progress.csv").write_text(
+        "sim_steps,executed_steps,wall_s\n1000000,900,100.0\n"
+    )
+    episodes = [{"return": 1.0, "sim_steps": 1000, "wall_s": 1.0}] * 2
+    (job / "results.json").write_text(json.dumps({"episodes": episodes}))
+    assert grid_status(grid(1_000_000), tmp_path) == [
+        "Hopper-v5/p/seed0  finished, training 1M/1M steps, episodes 2/2",
+        "1 of 1 jobs finished",
+    ]
+    # a rerun trains on to 3M (2M steps left: 200 s at the recorded speed) and plays both
+    # episodes again with the networks it ends with
+    line, summary = grid_status(grid(3_000_000), tmp_path)
+    assert line.startswith("Hopper-v5/p/seed0  started, training 1M/3M steps, episodes 0/2")
+    assert line.endswith("left about 3 min") and summary.startswith("0 of 1 jobs finished")

@@ -774,14 +774,27 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from prhea.experiment import duration_text, jobs_of, load_grid, run_experiment, select_jobs
+    from prhea.experiment import (
+        check_out,
+        check_planners,
+        duration_text,
+        jobs_of,
+        load_grid,
+        run_experiment,
+        select_jobs,
+    )
 
     if args.status and (args.force or args.ray is not None):
         raise UsageError(f"--status runs nothing: drop {'--force' if args.force else '--ray'}")
     grid = load_grid(args.grid)
-    for task in grid.tasks:
-        make_env(task, **grid.env_kwargs.get(task, {})).close()  # bad ids fail here, first
+    action_dims = {}
+    for task in grid.tasks:  # bad ids fail here, first
+        env = make_env(task, **grid.env_kwargs.get(task, {}))
+        action_dims[task] = int(np.prod(env.action_space.shape))
+        env.close()
     out = args.out or Path("experiments") / grid.name
+    check_out(out)
+    check_planners(select_jobs(jobs_of(grid), tuple(args.only)), action_dims)
     if args.status:
         from prhea.experiment import grid_status
 

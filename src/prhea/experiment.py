@@ -37,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from prhea.files import atomic_write_bytes
+from prhea.config import PlannerSettingsError
+from prhea.files import atomic_write_bytes, directory_kind
 from prhea.grid import Algo, ExperimentError, Grid, Job, jobs_of, load_grid
 from prhea.jobs import KINDS, JobInterruptedError
 from prhea.locks import LOCK_FILE, locked
@@ -386,6 +387,40 @@ def select_jobs(jobs: list[Job], only: tuple[str, ...] = ()) -> list[Job]:
     return [job for job in jobs if any(fnmatch.fnmatchcase(job.key, p) for p in only)]
 
 
+def check_out(out: Path) -> None:
+    """Refuse an experiment directory that is, or lies inside, a directory of another kind
+    (a training run, a job's folder; or inside another experiment): its jobs' folders and
+    files would mix with that one's."""
+    for folder in (out, *Path(out).resolve().parents):
+        kind = directory_kind(folder)
+        if kind is None or (folder is out and kind == "an experiment directory"):
+            continue
+        where = "is" if folder is out else f"lies inside {folder}, which is"
+        raise ExperimentError(
+            f"--out {out} {where} {kind}; give the experiment a directory of its own"
+        )
+
+
+def check_planners(jobs: list[Job], action_dims: dict[str, int]) -> None:
+    """Refuse, before any job runs, a planner that cannot be built on its task (given the
+    tasks' action sizes): the one a job plays with, and p-RHEA's training one. An
+    optimiser's elites at or above the population size is the case, as NP follows each
+    task's action size."""
+    from prhea.planner import population_size
+    from prhea.train import TrainConfig
+
+    for job in jobs:
+        configs = [] if job.algo.kind == "ppo" else [job.planner_config()]
+        if job.algo.kind == "prhea":
+            train = {**job.algo.planner, **job.algo.train}
+            configs.append(TrainConfig(env_id=job.task, **train).planner_config())
+        for config in configs:
+            try:
+                population_size(config, action_dims[job.task])
+            except PlannerSettingsError as exc:
+                raise ExperimentError(f"{job.key}: {exc}") from None
+
+
 def run_experiment(
     grid: Grid,
     out: Path,
@@ -408,6 +443,7 @@ def run_experiment(
     `progress(done, running, total, seconds_left)` is called as jobs start and finish, and
     every `PROGRESS_EVERY_S` between (`TimeLeft` estimates the time left)."""
     jobs = select_jobs(jobs_of(grid), only)
+    check_out(out)
     if ray_address not in (None, "local"):
         _check_reachable(ray_address)  # before any job directory is touched
     with locked(out, "experiment directory"):

@@ -49,3 +49,20 @@ def save_png(fig: Any, path: Path) -> None:
     fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
     plt.close(fig)
     atomic_write_bytes(path, buffer.getvalue())
+
+
+# The file that marks each kind of directory prhea writes
+MARKERS = (
+    ("grid.json", "an experiment directory"),
+    ("job.json", "a grid job's folder"),
+    ("config.json", "a training run"),
+)
+
+
+def directory_kind(path: Path) -> str | None:
+    """What prhea wrote `path` as ("a training run", "a grid job's folder", "an experiment
+    directory"), or None."""
+    for marker, kind in MARKERS:
+        if (Path(path) / marker).is_file():
+            return kind
+    return None

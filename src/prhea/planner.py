@@ -62,6 +62,23 @@ class PlanResult:
     final_obs: np.ndarray | None = None
 
 
+def population_size(config: PlannerConfig, action_dim: int) -> int:
+    """NP of a planner with `config` on a task of `action_dim` actions; refuses an
+    optimiser's elites (its default too) at or above it, which would select nothing.
+
+    NP follows the sequence's H x action_dim whatever the parametrisation, so that knots
+    search at the same simulator budget as per-step actions."""
+    size = config.population_size or paper_population_size(config.horizon * action_dim)
+    optimizer = OPTIMIZERS[config.optimizer]
+    elites = getattr(optimizer.Config(**config.optimizer_settings()), "elites", None)
+    if elites is not None and elites >= size:
+        raise PlannerSettingsError(
+            f"elites ({elites}) must be below the population size ({size} here): with as "
+            f"many elites as samples, {config.optimizer} selects nothing"
+        )
+    return size
+
+
 class Planner:
     """RHEA over a forward model: `plan(state)` per cycle, then `advance(T)` after acting."""
 
@@ -77,11 +94,7 @@ class Planner:
         self.rng = rng
         self.prior = prior
         horizon = config.horizon
-        # NP follows the sequence's H x action_dim whatever the parametrisation, so that
-        # knots search at the same simulator budget as per-step actions.
-        self.population_size = config.population_size or paper_population_size(
-            horizon * model.action_dim
-        )
+        self.population_size = population_size(config, model.action_dim)
         # before anything of the sequence's size is allocated
         check_memory(
             config, model, (config.knots or horizon) * model.action_dim, self.population_size
@@ -91,12 +104,6 @@ class Planner:
         )
         self.dim = self.controls.dim
         self.optimizer = make_optimizer(config.optimizer, **config.optimizer_settings())
-        elites = getattr(self.optimizer.config, "elites", None)  # its default too
-        if elites is not None and elites >= self.population_size:
-            raise PlannerSettingsError(
-                f"elites ({elites}) must be below the population size ({self.population_size} "
-                f"here): with as many elites as samples, {config.optimizer} selects nothing"
-            )
         self.problem = Problem(
             self.controls.low,
             self.controls.high,

@@ -69,12 +69,11 @@ def _task_facts(task: str) -> tuple[int, Any, float]:
         env.close()
 
 
-def job_cost(job: Job, folder: Path | None = None) -> JobCost:
-    """The simulator steps `job` will spend at most: its training budget (the one saved in
-    `folder`'s training run once there is one, which a resumed run keeps) and its episodes
-    (a planner's: limit x NG x NP x H; PPO's: one env step per step). PPO's training steps
-    are weighed apart (`TimeLeft.ppo_step_work`): their network updates cost far more than
-    the physics."""
+def job_cost(job: Job) -> JobCost:
+    """The simulator steps `job` will spend at most: its training budget (a run saved with
+    another trains on to the grid's, `PRHEAKind.train`) and its episodes (a planner's: limit
+    x NG x NP x H; PPO's: one env step per step). PPO's training steps are weighed apart
+    (`TimeLeft.ppo_step_work`): their network updates cost far more than the physics."""
     action_dim, spec, _ = _task_facts(job.task)
     limit = job.max_steps or episode_limit(None, spec)
     if job.algo.kind == "ppo":
@@ -83,11 +82,7 @@ def job_cost(job: Job, folder: Path | None = None) -> JobCost:
         config = job.planner_config()
         population = config.population_size or paper_population_size(config.horizon * action_dim)
         episode_bound = limit * config.generations * population * config.horizon
-    training = 0
-    if job.budget:
-        saved = saved_budget(folder) if folder is not None else None
-        training = saved or job.budget
-    return JobCost(training, episode_bound, job.episodes)
+    return JobCost(job.budget, episode_bound, job.episodes)
 
 
 def saved_budget(folder: Path) -> int | None:
@@ -118,14 +113,6 @@ def read_job_files(folder: Path) -> JobFiles:
         tuple(int(e["sim_steps"]) for e in episodes),
         training_s + sum(float(e.get("wall_s", 0.0)) for e in episodes),
     )
-
-
-def _results_fit(job: Job, folder: Path, files: JobFiles) -> bool:
-    """Whether a job's results are all the grid asks of it now: as many episodes, and for
-    p-RHEA networks trained to its budget."""
-    if len(files.played) < job.episodes:
-        return False
-    return job.algo.kind != "prhea" or saved_budget(folder) in (None, job.budget)
 
 
 def training_progress(run_dir: Path) -> tuple[int, float]:
@@ -177,17 +164,20 @@ class TimeLeft:
 
     def __init__(self, jobs: list[Job], out: Path) -> None:
         self.jobs, self.out = jobs, out
-        self.costs = {job.key: job_cost(job, out / job.key) for job in jobs}
+        self.costs = {job.key: job_cost(job) for job in jobs}
         self.step_seconds = {job.task: _task_facts(job.task)[2] for job in jobs}
         self._finished: dict[str, JobFiles] = {}
 
     def files(self, job: Job) -> JobFiles:
         if job.key in self._finished:
             return self._finished[job.key]
-        files = read_job_files(self.out / job.key)
-        if files.finished and not _results_fit(job, self.out / job.key, files):
-            # a rerun plays more episodes, or trains on to another budget, first
-            files = dataclasses.replace(files, finished=False)
+        folder = self.out / job.key
+        files = read_job_files(folder)
+        if job.algo.kind == "prhea" and saved_budget(folder) not in (None, job.budget):
+            # a rerun trains on to the grid's budget, then plays every episode again
+            files = dataclasses.replace(files, finished=False, played=())
+        elif files.finished and len(files.played) < job.episodes:
+            files = dataclasses.replace(files, finished=False)  # a rerun plays the missing ones
         if files.finished:
             self._finished[job.key] = files
         return files

@@ -39,7 +39,7 @@ from prhea import checkpoint
 from prhea.buffer import ReplayBuffer
 from prhea.config import MemoryBoundError, PlannerConfig, default_budget
 from prhea.events import ScalarWriter
-from prhea.files import atomic_write_bytes, keep_rows, save_png
+from prhea.files import atomic_write_bytes, directory_kind, keep_rows, save_png
 from prhea.learner import make_learner
 from prhea.locks import DirectoryLock
 from prhea.mlp import mlp_forward
@@ -269,6 +269,8 @@ class Trainer:
         learner: str = "auto",
     ) -> Trainer:
         run_dir = Path(run_dir)
+        if (kind := directory_kind(run_dir)) not in (None, "a training run"):
+            raise FileExistsError(f"{run_dir} is {kind}; give the run a directory of its own")
         existed = run_dir.exists()
         lock = DirectoryLock(run_dir, "run directory")
         try:
