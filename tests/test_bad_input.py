@@ -1,8 +1,10 @@
 """Bad input gets one clear line and exit status 2, never a traceback."""
 
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -285,3 +287,22 @@ def test_a_grid_whose_elites_fill_a_tasks_population_is_refused_before_any_job(t
         "experiment", str(grid), "--out", str(tmp_path / "exp"), "--status", "--only", "Hopper*"
     )
     assert hopper.returncode == 0, hopper.stderr
+
+
+@pytest.mark.parametrize("delay", [0.3, 1.0, 1.6, 2.4, 4.0])
+def test_ctrl_c_stops_a_command_whenever_it_comes(delay):
+    # While the command loads (MuJoCo, JAX), and once it plays: a Ctrl-C that came during an
+    # import or inside JAX's garbage-collector callback used to be lost, and the episode
+    # played to its end with exit 0
+    process = subprocess.Popen(
+        [sys.executable, "-m", "prhea", "play", "Hopper-v5", "--threads", "1", "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(delay)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert stderr.strip().splitlines()[-1].startswith("prhea: interrupted")

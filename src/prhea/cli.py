@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import _thread
 import argparse
 import ast
 import dataclasses
+import importlib
 import json
 import math
 import os
+import signal
 import sys
 import tempfile
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
@@ -30,6 +34,7 @@ from prhea.optim import OPTIMIZERS, option_fields  # noqa: E402
 from prhea.optim.controls import INTERPOLATIONS  # noqa: E402
 from prhea.sim.backends import BACKENDS  # noqa: E402
 from prhea.sim.mujoco import MAX_THREADS, make_env  # noqa: E402
+from prhea.stopping import interrupts_after  # noqa: E402
 
 if TYPE_CHECKING:
     from prhea.train import TrainConfig
@@ -1001,20 +1006,40 @@ def _check_resume_options(args: argparse.Namespace) -> None:
         )
 
 
-def main(argv: list[str] | None = None) -> int:
-    from prhea.checkpoint import CheckpointError
-    from prhea.experiment import ExperimentError, JobInterruptedError
-    from prhea.kernel import StaleKernelError
-    from prhea.play import ForwardModelMismatchError, NoRenderingError, ReplayMismatchError
-    from prhea.ppo import BaselinesUnavailableError
-    from prhea.report import ReportError
-    from prhea.sim.mujoco import UnsupportedEnvError
+# The modules each command loads, imported while a Ctrl-C is held back (`main`): a
+# KeyboardInterrupt inside MuJoCo's C++ bindings while they load aborts the process.
+COMMAND_MODULES = {
+    "play": ("prhea.evaluate", "prhea.play"),
+    "train": ("prhea.train",),
+    "experiment": ("prhea.experiment", "prhea.jobs"),
+    "report": ("prhea.report",),
+    "bench": ("prhea.bench",),
+}
 
-    _quiet_mujoco_warnings()
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if (args.command == "train" and args.resume is not None) or args.command == "bench":
-        args.explicit = _explicit_options(parser, argv)
+
+def main(argv: list[str] | None = None) -> int:
+    interrupts = _watch_interrupts()
+    try:
+        with interrupts_after():
+            from prhea.checkpoint import CheckpointError
+            from prhea.experiment import ExperimentError, JobInterruptedError
+            from prhea.kernel import StaleKernelError
+            from prhea.play import ForwardModelMismatchError, NoRenderingError, ReplayMismatchError
+            from prhea.ppo import BaselinesUnavailableError
+            from prhea.report import ReportError
+            from prhea.sim.mujoco import UnsupportedEnvError
+
+        _quiet_mujoco_warnings()
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if (args.command == "train" and args.resume is not None) or args.command == "bench":
+            args.explicit = _explicit_options(parser, argv)
+        with interrupts_after():  # the command's own modules: MuJoCo's rollout, JAX
+            for module in COMMAND_MODULES[args.command]:
+                importlib.import_module(module)
+    except KeyboardInterrupt:
+        _say("prhea: interrupted while starting; nothing was done")
+        return 130
     commands = {
         "play": cmd_play,
         "train": cmd_train,
@@ -1047,6 +1072,38 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, JobInterruptedError):
         _say(f"prhea: interrupted; {_what_was_kept(args)}")
         return 130
+    except Exception:
+        if not interrupts:
+            raise
+        # a library that turned the KeyboardInterrupt into an error of its own (an import
+        # cut short reads as a missing dependency to Gymnasium)
+        _say(f"prhea: interrupted; {_what_was_kept(args)}")
+        return 130
+
+
+def _watch_interrupts() -> list[int]:
+    """Make Ctrl-C stop the command whenever it comes, and note that it came (the list this
+    returns fills with each SIGINT). A KeyboardInterrupt raised while
+    Python runs a garbage-collector callback (JAX registers one) cannot propagate: Python
+    reports it as unraisable and goes on, and the command ran to its end. The hook sends
+    such an interrupt again, to whatever handles SIGINT then, from a thread of its own: sent
+    from inside the hook, it would be raised there and be swallowed in turn."""
+    previous = sys.unraisablehook
+    interrupts: list[int] = []
+
+    def hook(unraisable: Any) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            threading.Timer(0.01, _thread.interrupt_main).start()
+        else:
+            previous(unraisable)
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        interrupts.append(signum)
+        signal.default_int_handler(signum, frame)
+
+    sys.unraisablehook = hook
+    signal.signal(signal.SIGINT, on_sigint)
+    return interrupts
 
 
 def _one_line(exc: BaseException) -> str:

@@ -24,3 +24,22 @@ def handling(handler: Handler, signals: tuple[int, ...] = STOP_SIGNALS) -> Itera
         for s, old in previous.items():
             # None: a handler not installed from Python; the default is the closest
             signal.signal(s, old if old is not None else signal.SIG_DFL)
+
+
+@contextmanager
+def interrupts_after() -> Iterator[None]:
+    """Hold back Ctrl-C (SIGINT) until the block is over, then raise KeyboardInterrupt if
+    one came. For imports: a KeyboardInterrupt raised inside a C extension's initialisation
+    turns into an ImportError, or worse. An error of the block after a Ctrl-C is taken as
+    its doing (a terminal's Ctrl-C also stops the subprocesses an import may start, as
+    pyGLFW's does) and raised as KeyboardInterrupt too."""
+    pending: list[int] = []
+    with handling(lambda signum, frame: pending.append(signum), (signal.SIGINT,)):
+        try:
+            yield
+        except Exception as exc:
+            if pending:
+                raise KeyboardInterrupt from exc
+            raise
+    if pending:
+        raise KeyboardInterrupt
