@@ -60,6 +60,15 @@ def run_cli(*args):
             "replay-start (30000) must be between 0 and the buffer size (20000)",
         ),
         (["bench", "Hopper-v5", "--states", "1", "--seed", str(2**64)], "--seed"),
+        (
+            ["play", "Hopper-v5", "--optimizer", "pycma", "--population-size", "2"],
+            "pycma needs a population of at least 3, got 2",
+        ),
+        # env kwargs that gymnasium.make takes but reset chokes on ('nan' is text, not a float)
+        (
+            ["play", "Hopper-v5", "--env-kwargs", "reset_noise_scale:nan", "--max-steps", "1"],
+            "cannot reset Hopper-v5 with reset_noise_scale='nan' (TypeError",
+        ),
     ],
 )
 def test_cli_bad_input_is_one_line_and_exit_2(args, needle):
@@ -306,3 +315,48 @@ def test_ctrl_c_stops_a_command_whenever_it_comes(delay):
     assert process.returncode == 130, stderr
     assert "Traceback" not in stderr
     assert stderr.strip().splitlines()[-1].startswith("prhea: interrupted")
+
+
+@pytest.mark.parametrize(
+    ("spaces", "needle"),
+    [
+        (
+            "observation_space=gym.spaces.Dict({'x': gym.spaces.Box(-np.inf, np.inf, (2,))})",
+            "has a Dict observation",
+        ),
+        ("observation_space=gym.spaces.Box(-np.inf, np.inf, (2,))", "has a Discrete action"),
+    ],
+)
+def test_a_users_env_whose_spaces_prhea_cannot_plan_is_one_line(tmp_path, spaces, needle):
+    # goal-conditioned envs observe dicts; some envs act discretely
+    xml = tmp_path / "swing.xml"
+    xml.write_text(SWING)
+    (tmp_path / "odd_task.py").write_text(
+        "import numpy as np, gymnasium as gym\n"
+        "from gymnasium.envs.mujoco.mujoco_env import MujocoEnv\n"
+        "class Odd(MujocoEnv):\n"
+        "    metadata = {'render_modes': ['rgb_array'], 'render_fps': 250}\n"
+        "    def __init__(self, **kw):\n"
+        f"        super().__init__({str(xml)!r}, 2, {spaces}, **kw)\n"
+        "        if 'Discrete' in repr(self._needle):\n"
+        "            self.action_space = gym.spaces.Discrete(3)\n"
+        f"    _needle = {needle!r}\n"
+        "    def _get_obs(self):\n"
+        "        return np.concatenate([self.data.qpos, self.data.qvel])\n"
+        "gym.register('Odd-v0', entry_point=Odd, max_episode_steps=50)\n"
+    )
+    for command in (["play", "odd_task:Odd-v0", "--max-steps", "3"], ["train", "odd_task:Odd-v0"]):
+        result = subprocess.run(
+            [sys.executable, "-m", "prhea.cli", *command],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=tmp_path,
+            env={**os.environ, "PYTHONPATH": str(tmp_path)},
+        )
+        assert result.returncode == 2, result.stderr
+        assert "Traceback" not in result.stderr
+        assert result.stderr.strip().splitlines() == [
+            f"prhea: error: 'odd_task:Odd-v0' {needle} space; prhea plans continuous actions "
+            "and learns from flat observations (Box spaces)"
+        ]

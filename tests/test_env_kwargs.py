@@ -118,3 +118,44 @@ def test_grid_env_kwargs_reach_the_jobs_and_their_trajectories(tmp_path):
     assert json.loads((job / "job.json").read_text())["env_kwargs"] == {"frame_skip": 5}
     replayed, saved = replay_return(job / "episodes" / "episode0.npz")
     assert replayed == pytest.approx(saved, abs=1e-9)
+
+
+def test_a_model_file_edited_in_place_is_noticed_by_a_grid_and_a_resume(tmp_path):
+    # a relative xml_file is the user's file here, not one of Gymnasium's assets; editing it
+    # under the same name changes the physics, which neither a grid job nor a run may mix in
+    import gymnasium
+
+    assets = __import__("pathlib").Path(gymnasium.__file__).parent / "envs/mujoco/assets"
+    (tmp_path / "my_hopper.xml").write_text((assets / "hopper.xml").read_text())
+    grid = tmp_path / "g.toml"
+    grid.write_text(
+        "name = 'g'\ntasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 1\nmax_steps = 2\n"
+        "env_kwargs = { 'Hopper-v5' = { xml_file = 'my_hopper.xml' } }\n"
+        "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 2\ngenerations = 1\n"
+    )
+
+    def cli(*args):
+        return subprocess.run(
+            [sys.executable, "-m", "prhea", *args],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            cwd=tmp_path,
+        )
+
+    assert cli("experiment", "g.toml", "--no-progress").returncode == 0
+    trained = cli(
+        "train", "Hopper-v5", "--env-kwargs", "xml_file:my_hopper.xml", "--budget", "300",
+        "--horizon", "2", "--replay-start", "20", "--out", "run", "--no-progress",
+    )  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    xml = tmp_path / "my_hopper.xml"
+    xml.write_text(xml.read_text() + "<!-- edited: any change of the file counts -->\n")
+    again = cli("experiment", "g.toml", "--no-progress")
+    assert again.returncode == 2 and "Traceback" not in again.stderr
+    assert "Hopper-v5/r/seed0: the file xml_file names was edited since the job ran" in (
+        again.stderr
+    )
+    resumed = cli("train", "--resume", "run", "--budget", "600", "--no-progress")
+    assert resumed.returncode == 2 and "Traceback" not in resumed.stderr
+    assert "run trained with xml_file 'my_hopper.xml', which was edited" in resumed.stderr

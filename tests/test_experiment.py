@@ -392,6 +392,11 @@ def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
     waiting_rhea = dict(result("rhea-h50", "rhea", 50, 50, 0, []))
     text = tables(results, unfinished=[waiting_rhea])
     assert "| not finished yet (1 job) | 439 +- 82 |" in text
+    # the paper's settings on another model (an xml_file, ...) are not the paper's task
+    own = dict(result("rhea-h50", "rhea", 50, 50, 0, [900.0]), env_kwargs={"xml_file": "x"})
+    text = tables([*results, own])
+    assert "| not in this grid | 439 +- 82 |" in text
+    assert "| 900.0 +- 0.0 (1 seed, 1 episode) | - |" in text.split("## ")[3]
 
 
 def test_budget_tables_rank_algorithms_with_their_steps_per_executed_action():

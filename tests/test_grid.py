@@ -43,6 +43,9 @@ def write(tmp_path, text, name="grid.toml"):
     return path
 
 
+PRHEA = "[[algos]]\nname = 'p'\nalgo = 'prhea'\n"
+
+
 @pytest.mark.parametrize(
     ("content", "needle"),
     [
@@ -66,6 +69,17 @@ def write(tmp_path, text, name="grid.toml"):
         (HEAD + RHEA + "planner = { gamma = 'x' }\n", "planner.gamma must be float"),
         (HEAD + RHEA + "planner = { gamma = 2.0 }\n", "gamma must be in (0, 1]"),
         (HEAD + RHEA + "planner = { horizon = 5 }\n", "set horizon on the algorithm"),
+        # the command line's ranges hold in grids too (NaN, inf and signs included)
+        (HEAD + RHEA + "planner = { reward_scale = nan }\n", "reward-scale must be a finite"),
+        (HEAD + RHEA + "planner = { reward_scale = -1.0 }\n", "reward-scale must be a finite"),
+        (HEAD + RHEA + "planner = { sigma_scale = inf }\n", "sigma-scale must be a finite"),
+        (HEAD + PRHEA + "train = { learning_rate = nan }\n", "learning-rate must be a finite"),
+        (HEAD + PRHEA + "train = { learning_rate = -1.0 }\n", "learning-rate must be a finite"),
+        (HEAD + PRHEA + "train = { rms_eps = 0.0 }\n", "rms-eps must be a finite number > 0"),
+        (HEAD + PRHEA + "train = { rms_decay = 2.0 }\n", "rms-decay must be in (0, 1]"),
+        (HEAD + PRHEA + "train = { rms_decay = nan }\n", "rms-decay must be in (0, 1]"),
+        (HEAD + PRHEA + "train = { max_grad_norm = inf }\n", "max-grad-norm must be a finite"),
+        (HEAD + PRHEA + "train = { reward_scale = nan }\n", "reward-scale must be a finite"),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { seed = 3 }\n", "job's own"),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { batch = 3 }\n", "unknown"),
         (

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -80,8 +81,12 @@ class PlannerConfig:
             raise ValueError(f"population size must be >= 2, got {self.population_size}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
-        if not self.sigma_scale > 0:
-            raise ValueError(f"sigma scale must be > 0, got {self.sigma_scale}")
+        for name in ("sigma_scale", "reward_scale"):  # as the command line's ranges
+            if not 0 < getattr(self, name) < math.inf:  # also refuses NaN
+                raise ValueError(
+                    f"{name.replace('_', '-')} must be a finite number > 0, got "
+                    f"{getattr(self, name)}"
+                )
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(
                 f"unknown optimizer {self.optimizer!r}; choose from {', '.join(OPTIMIZERS)}"

@@ -106,6 +106,12 @@ def changed_jobs(jobs: list[Job], out: Path) -> dict[str, list[str]]:
                 continue
             if key == "episode_seed" and not _played_any(folder):
                 continue
+            if key == "env_files" and key not in saved:
+                continue  # a job.json from before it recorded them: the files are taken as they are
+            if key == "env_files":
+                edited = sorted(k for k in {*old, *new} if old.get(k) != new.get(k))
+                diffs.append(f"the file {', '.join(edited)} names was edited since the job ran")
+                continue
             diffs.append(f"{key} {_short(old)} -> {_short(new)}")
         if diffs:
             changed[job.key] = diffs

@@ -24,7 +24,9 @@ and optionally:
   yet may change it.
 
 A grid's `env_kwargs` table gives a task's `gymnasium.make` keyword arguments, e.g.
-`env_kwargs = { "Hopper-v5" = { xml_file = "my_hopper.xml" } }`.
+`env_kwargs = { "Hopper-v5" = { xml_file = "my_hopper.xml" } }` (a path, absolute or
+relative to the directory prhea runs in; the jobs record the file's SHA-256, and a job
+whose file was edited since it ran counts as changed).
 
 Every key is checked: unknown keys, wrong types, unsafe names (they become directories),
 and values out of range are `ExperimentError`s naming the file and the key.
@@ -163,6 +165,12 @@ class Job:
             horizon=self.algo.horizon, generations=self.algo.generations, **self.algo.planner
         )
 
+    def env_files(self) -> dict[str, str]:
+        """The SHA-256 of the model files its env kwargs name (`xml_file`)."""
+        from prhea.sim.mujoco import env_files
+
+        return env_files(self.env_kwargs)
+
     def settings(self) -> dict[str, Any]:
         """Everything that decides the job's results, as JSON values: a job directory
         remembers it, and a rerun of an edited grid is checked against it."""
@@ -179,6 +187,7 @@ class Job:
             "planner": dict(sorted(self.algo.planner.items())),
             "train": dict(sorted(self.algo.train.items())),
             "env_kwargs": dict(sorted(self.env_kwargs.items())),
+            "env_files": self.env_files(),
             "episode_seed": self.episode_seed,
         }
 

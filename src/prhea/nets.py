@@ -51,6 +51,20 @@ class LearnConfig:
     updates_per_cycle: int = 50
     """Training times per cycle NT."""
 
+    def __post_init__(self) -> None:
+        # the command line's ranges (its `_positive_float`, `_probability`), for grids too
+        for name in ("learning_rate", "rms_eps", "max_grad_norm"):
+            if not 0 < getattr(self, name) < math.inf:  # also refuses NaN
+                raise ValueError(
+                    f"{name.replace('_', '-')} must be a finite number > 0, got "
+                    f"{getattr(self, name)}"
+                )
+        if not 0 < self.rms_decay <= 1:
+            raise ValueError(f"rms-decay must be in (0, 1], got {self.rms_decay}")
+        for name in ("batch_size", "updates_per_cycle"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name.replace('_', '-')} must be >= 1")
+
 
 def init_params(key: jax.Array, obs_dim: int, action_dim: int) -> Params:
     """Orthogonal weights (gain sqrt 2, policy head 0.01, value head 1), zero biases."""

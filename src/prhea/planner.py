@@ -63,13 +63,19 @@ class PlanResult:
 
 
 def population_size(config: PlannerConfig, action_dim: int) -> int:
-    """NP of a planner with `config` on a task of `action_dim` actions; refuses an
-    optimiser's elites (its default too) at or above it, which would select nothing.
+    """NP of a planner with `config` on a task of `action_dim` actions; refuses one below
+    the optimiser's smallest, and an optimiser's elites (its default too) at or above it,
+    which would select nothing.
 
     NP follows the sequence's H x action_dim whatever the parametrisation, so that knots
     search at the same simulator budget as per-step actions."""
     size = config.population_size or paper_population_size(config.horizon * action_dim)
     optimizer = OPTIMIZERS[config.optimizer]
+    smallest = getattr(optimizer, "min_population_size", 2)
+    if size < smallest:
+        raise PlannerSettingsError(
+            f"{config.optimizer} needs a population of at least {smallest}, got {size}"
+        )
     elites = getattr(optimizer.Config(**config.optimizer_settings()), "elites", None)
     if elites is not None and elites >= size:
         raise PlannerSettingsError(

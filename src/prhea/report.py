@@ -142,8 +142,10 @@ def paper_column(result: dict) -> str | None:
     """The paper's column whose planner settings a job plays with, if any: the kind,
     horizon and generations, over full-length episodes. (p-RHEA's training budget may still
     differ from the paper's; `tables` says so in the cell.)"""
-    if result.get("max_steps") is not None or result.get("planner") or result.get("train"):
-        return None  # cut episodes, or another optimiser or training than the paper's
+    if any(result.get(key) for key in ("planner", "train", "env_kwargs")):
+        return None  # another optimiser, training or env (an xml_file, ...) than the paper's
+    if result.get("max_steps") is not None:
+        return None  # cut episodes
     if result["kind"] == "ppo":
         return "PPO2" if result.get("budget") == PPO_BUDGET else None
     return PAPER_SETTINGS.get((result["kind"], result["horizon"], result["generations"]))

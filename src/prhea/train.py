@@ -48,6 +48,7 @@ from prhea.planner import Planner, PlanResult, available_memory
 from prhea.play import check_reward, episode_limit
 from prhea.prior import LearnedPrior
 from prhea.sim import make_env, make_forward_model
+from prhea.sim.mujoco import env_files
 from prhea.stopping import handling
 
 # Draw curve.png when the run stops and, while it runs, every this many seconds: the first
@@ -67,6 +68,21 @@ PROGRESS_COLUMNS = (
     "sim_steps_per_s",
     "learn_s",
 )
+
+
+def _check_env_files(run_dir: Path, recorded: dict[str, str] | None, env_kwargs: dict) -> None:
+    """Refuse to resume a run whose model file (`xml_file`) was edited since it trained:
+    its networks and buffer hold the old physics (a run from before the files were
+    recorded is taken as it is)."""
+    if recorded is None:
+        return
+    now = env_files(env_kwargs)
+    for key in sorted({*recorded, *now}):
+        if recorded.get(key) != now.get(key):
+            raise checkpoint.CheckpointError(
+                f"{run_dir} trained with {key} {env_kwargs.get(key)!r}, which was edited (or "
+                "removed) since; put it back as it was, or train a new run"
+            )
 
 
 @dataclass(frozen=True)
@@ -141,6 +157,7 @@ class TrainConfig:
         if self.value_target_tau is not None and not 0 < self.value_target_tau <= 1:
             raise ValueError(f"value-target-tau must be in (0, 1], got {self.value_target_tau}")
         self.planner_config()  # validates the planner settings
+        self.learn_config()  # and the learner's
 
     @property
     def total_budget(self) -> int:
@@ -316,11 +333,13 @@ class Trainer:
         cls, run_dir: Path, threads: int | None, budget: int | None, learner: str
     ) -> Trainer:
         try:
-            saved = json.loads((run_dir / "config.json").read_text())["config"]
-        except (OSError, ValueError, KeyError) as exc:
+            payload = json.loads((run_dir / "config.json").read_text())
+            saved = payload["config"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
             raise checkpoint.CheckpointError(
                 f"{run_dir} has no readable config.json ({exc})"
             ) from None
+        _check_env_files(run_dir, payload.get("env_files"), saved.get("env_kwargs") or {})
         try:
             ran_with = TrainConfig(**saved).total_budget
             if budget is not None:
@@ -372,7 +391,11 @@ class Trainer:
         return trainer
 
     def _write_config(self) -> None:
-        payload = {"config": dataclasses.asdict(self.config), "versions": checkpoint.versions()}
+        payload = {
+            "config": dataclasses.asdict(self.config),
+            "versions": checkpoint.versions(),
+            "env_files": env_files(self.config.env_kwargs),
+        }
         atomic_write_bytes(self.run_dir / "config.json", json.dumps(payload, indent=2).encode())
 
     # -- the loop ------------------------------------------------------------------------------

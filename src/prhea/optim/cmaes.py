@@ -236,6 +236,7 @@ class PyCMA:
 
     name = "pycma"
     Config = CMAESConfig
+    min_population_size = 3  # pycma refuses 2 (its mu would be 1 of 2 with no mirrors)
 
     def __init__(self, config: CMAESConfig | None = None) -> None:
         self.config = config or CMAESConfig()

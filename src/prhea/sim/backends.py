@@ -43,7 +43,15 @@ def make_forward_model(
         return EnvCopyModel(env, threads)
     kernel = native.load() if backend in ("auto", "native") else None
     if kernel is not None:
-        return NativeModel(env, task, kernel, threads)
+        try:
+            return NativeModel(env, task, kernel, threads)
+        except IndexError as exc:  # an xml_file whose model lacks what the task reads
+            name = unwrapped.spec.id if unwrapped.spec else type(unwrapped).__name__
+            raise UnsupportedEnvError(
+                f"{name}'s model does not have the joints or bodies its task reads "
+                f"({exc}); is its xml_file a model of {name}? --backend env-copy plans "
+                "through the env's own step"
+            ) from None
     if backend == "native":
         why = (
             f"is disabled by {native_library.DISABLE_VARIABLE}"
