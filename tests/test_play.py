@@ -64,7 +64,7 @@ def test_human_output_has_a_summary_and_a_progress_bar():
         "play", "Hopper-v5", "--horizon", "10", "--generations", "5", "--max-steps", "30"
     )
     assert result.returncode == 0, result.stderr
-    assert "Hopper-v5 rhea H=10 NG=5: return" in result.stdout
+    assert "Hopper-v5 rhea H=10 NG=5 cmaes: return" in result.stdout
     assert "sim_steps_s" in result.stderr  # the tqdm bar's sim-steps/s field
 
 
@@ -144,3 +144,28 @@ def test_pretrained_priors_ship_with_the_package():
     shipped = sorted(p.stem for p in PRETRAINED.glob("*.npz"))
     assert missing.returncode == 2, missing.stderr
     assert f"no pretrained prior for Reacher-v5; shipped: {', '.join(shipped)}" in missing.stderr
+
+
+def test_prhea_plays_with_the_optimiser_and_knots_its_networks_trained_with(tmp_path):
+    run = tmp_path / "run"
+    trained = run_cli(
+        "train", "InvertedPendulum-v5", "--optimizer", "icem", "--elites", "3", "--knots", "2",
+        "--interpolation", "linear", "--horizon", "4", "--budget", "300", "--replay-start",
+        "20", "--out", str(run), "--no-progress",
+    )  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    play = ["play", "InvertedPendulum-v5", "--algo", "prhea", "--checkpoint", str(run)]
+    result = run_cli(*play, "--max-steps", "2", "--json")
+    assert result.returncode == 0, result.stderr
+    played = json.loads(result.stdout)
+    assert (played["optimizer"], played["knots"], played["interpolation"]) == ("icem", 2, "linear")
+    assert (
+        "prhea: planning as the networks were trained (--optimizer icem --elites 3 --knots 2 "
+        "--interpolation linear); options given here win"
+    ) in result.stderr
+    # options given win, and a choice of optimiser takes none of the trained one's settings
+    result = run_cli(*play, "--max-steps", "2", "--json", "--optimizer", "mppi", "--knots", "3")
+    assert result.returncode == 0, result.stderr
+    played = json.loads(result.stdout)
+    assert (played["optimizer"], played["knots"], played["interpolation"]) == ("mppi", 3, "zero")
+    assert "planning as the networks were trained" not in result.stderr

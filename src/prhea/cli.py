@@ -610,6 +610,38 @@ def _say_env_kwargs(args: argparse.Namespace, used: dict[str, Any], trained: dic
         )
 
 
+def _plan_as_trained(args: argparse.Namespace) -> None:
+    """p-RHEA plays with the optimiser and control parametrisation its networks were trained
+    with (a run directory records them), for those not given on the command line, and says
+    so: a policy fitted to iCEM over knots is not CMA-ES's per step. H and NG stay the
+    play's own (20 and 5 by default, the paper's)."""
+    path = Path(args.checkpoint) / "config.json" if args.checkpoint != "pretrained" else None
+    if path is None or not path.is_file():
+        return  # a checkpoint file, or the shipped priors (all CMA-ES per step)
+    try:
+        trained = json.loads(path.read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # PlannerAgent names what is wrong with the run
+    adopted = {}
+    if "optimizer" not in args.explicit and trained.get("optimizer", args.optimizer) != (
+        args.optimizer
+    ):
+        adopted["optimizer"] = trained["optimizer"]
+    if "optimizer" not in args.explicit:
+        for name in option_fields():
+            if name not in args.explicit and trained.get(name) is not None:
+                adopted[name] = trained[name]
+    if not {"knots", "interpolation"} & set(args.explicit):
+        for name, default in (("knots", None), ("interpolation", "zero")):
+            if trained.get(name, default) != default:
+                adopted[name] = trained[name]
+    for name, value in adopted.items():
+        setattr(args, name, value)
+    if adopted:
+        shown = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in adopted.items())
+        _say(f"prhea: planning as the networks were trained ({shown}); options given here win")
+
+
 def cmd_play(args: argparse.Namespace) -> int:
     from prhea.evaluate import PlannerAgent
     from prhea.play import VideoRecorder, save_trajectory
@@ -624,6 +656,8 @@ def cmd_play(args: argparse.Namespace) -> int:
         raise UsageError(f"--seed + --episodes - 1 must be at most {SEED_MAX} (int64 seeds)")
     if args.video is not None:
         _check_video_path(args.video)
+    if args.algo == "prhea":
+        _plan_as_trained(args)
     config = _planner_config(args)
     agent = PlannerAgent(
         args.env_id,
@@ -673,6 +707,9 @@ def cmd_play(args: argparse.Namespace) -> int:
         "algo": args.algo,
         "horizon": config.horizon,
         "generations": config.generations,
+        "optimizer": config.optimizer,
+        "knots": config.knots,
+        "interpolation": config.interpolation,
         "population_size": agent.population_size,
         "threads": agent.model.threads,
         "episodes": [e.summary() for e in episodes],
@@ -684,9 +721,11 @@ def cmd_play(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
     else:
+        knots = f" over {config.knots} {config.interpolation} knots" if config.knots else ""
         print(
-            f"{args.env_id} {args.algo} H={config.horizon} NG={config.generations}: "
-            f"return {result['mean']:.2f} +- {result['std']:.2f} over {len(episodes)} episode(s)"
+            f"{args.env_id} {args.algo} H={config.horizon} NG={config.generations} "
+            f"{config.optimizer}{knots}: return {result['mean']:.2f} +- {result['std']:.2f} "
+            f"over {len(episodes)} episode{'s' if len(episodes) != 1 else ''}"
         )
     return 0
 
@@ -1032,7 +1071,7 @@ def main(argv: list[str] | None = None) -> int:
         _quiet_mujoco_warnings()
         parser = build_parser()
         args = parser.parse_args(argv)
-        if (args.command == "train" and args.resume is not None) or args.command == "bench":
+        if args.command in ("train", "bench", "play"):
             args.explicit = _explicit_options(parser, argv)
         with interrupts_after():  # the command's own modules: MuJoCo's rollout, JAX
             for module in COMMAND_MODULES[args.command]:
