@@ -64,6 +64,8 @@ def run_cli(*args):
             ["play", "Hopper-v5", "--optimizer", "pycma", "--population-size", "2"],
             "pycma needs a population of at least 3, got 2",
         ),
+        (["report", "/no/such/experiment"], "/no/such/experiment does not exist"),
+        (["train", "Hopper-v5", "--budget", "1.5e3x"], "--budget"),
         # env kwargs that gymnasium.make takes but reset chokes on ('nan' is text, not a float)
         (
             ["play", "Hopper-v5", "--env-kwargs", "reset_noise_scale:nan", "--max-steps", "1"],

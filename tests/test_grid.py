@@ -81,6 +81,7 @@ PRHEA = "[[algos]]\nname = 'p'\nalgo = 'prhea'\n"
         (HEAD + PRHEA + "train = { max_grad_norm = inf }\n", "max-grad-norm must be a finite"),
         (HEAD + PRHEA + "train = { reward_scale = nan }\n", "reward-scale must be a finite"),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { seed = 3 }\n", "job's own"),
+        (HEAD + PRHEA + "train = { env_kwargs = { frame_skip = 2 } }\n", "is the grid's"),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { batch = 3 }\n", "unknown"),
         (
             HEAD

@@ -100,7 +100,10 @@ def load(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     if path.is_dir():
         path = path / FILENAME
     if not path.exists():
-        raise CheckpointError(f"no checkpoint at {path}")
+        hint = ""
+        if (path.parent / "train" / FILENAME).exists():  # a grid job's folder
+            hint = f"; its training run is {path.parent / 'train'}"
+        raise CheckpointError(f"no checkpoint at {path}{hint}")
     try:
         with np.load(path, allow_pickle=False) as f:
             arrays = {name: f[name] for name in f.files}

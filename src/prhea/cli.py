@@ -72,6 +72,15 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def _whole_float(text: str) -> int | None:
+    """The integer a float literal such as 1e6 or 2.5e7 stands for; None if it is not one."""
+    try:
+        value = float(text)
+    except ValueError:
+        return None
+    return int(value) if math.isfinite(value) and value == int(value) else None
+
+
 def _at_least(minimum: int, maximum: int = 2**63 - 1):
     """An integer option in [minimum, maximum] (by default within int64, which numpy and
     the kernel take)."""
@@ -80,7 +89,9 @@ def _at_least(minimum: int, maximum: int = 2**63 - 1):
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+            value = _whole_float(text)  # 1e6, as budgets are written
+            if value is None:
+                raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
         if value < minimum or (maximum is not None and value > maximum):
             bound = f"between {minimum} and {maximum}" if maximum < 2**63 - 1 else f">= {minimum}"
             if value > maximum and maximum == 2**63 - 1:

@@ -419,6 +419,11 @@ def _check_settings(r: _Reader, algo: Algo, task: str) -> None:
     for key in ("horizon", "generations"):
         if key in algo.planner:
             raise r.error(f"planner.{key}: set {key} on the algorithm itself")
+    if "env_kwargs" in algo.train or "env_kwargs" in algo.planner:
+        raise r.error(
+            "env_kwargs is the grid's, per task: set env_kwargs = { TASK = { ... } } at its "
+            "top level"
+        )
     owned = sorted(_JOB_OWNED & set(algo.train))
     if owned:
         raise r.error(f"train.{owned[0]} is the job's own; set it on the algorithm")

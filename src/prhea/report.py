@@ -83,6 +83,8 @@ def load_results(experiment: Path) -> list[dict]:
         results = [r for r in results if _key(r) in place]
         results.sort(key=lambda r: place[_key(r)])
     if not results:
+        if not Path(experiment).is_dir():
+            raise ReportError(f"{experiment} does not exist; give an experiment directory")
         raise ReportError(f"{experiment} holds no finished jobs (no */*/seed*/results.json)")
     return results
 
