@@ -5,6 +5,7 @@ from __future__ import annotations
 import _thread
 import argparse
 import ast
+import contextlib
 import dataclasses
 import importlib
 import json
@@ -14,6 +15,7 @@ import signal
 import sys
 import tempfile
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
@@ -34,7 +36,7 @@ from prhea.optim import OPTIMIZERS, option_fields  # noqa: E402
 from prhea.optim.controls import INTERPOLATIONS  # noqa: E402
 from prhea.sim.backends import BACKENDS  # noqa: E402
 from prhea.sim.mujoco import MAX_THREADS, make_env  # noqa: E402
-from prhea.stopping import interrupts_after  # noqa: E402
+from prhea.stopping import handling, interrupts_after  # noqa: E402
 
 if TYPE_CHECKING:
     from prhea.train import TrainConfig
@@ -626,8 +628,8 @@ def _plan_as_trained(args: argparse.Namespace) -> None:
     with (a run directory records them), for those not given on the command line, and says
     so: a policy fitted to iCEM over knots is not CMA-ES's per step. H and NG stay the
     play's own (20 and 5 by default, the paper's)."""
-    path = Path(args.checkpoint) / "config.json" if args.checkpoint != "pretrained" else None
-    if path is None or not path.is_file():
+    path = Path(args.checkpoint) / "config.json"
+    if not path.is_file():
         return  # a checkpoint file, or the shipped priors (all CMA-ES per step)
     try:
         trained = json.loads(path.read_text())["config"]
@@ -1068,7 +1070,11 @@ COMMAND_MODULES = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    interrupts = _watch_interrupts()
+    with _watching_interrupts() as interrupts:
+        return _main(argv, interrupts)
+
+
+def _main(argv: list[str] | None, interrupts: list[int]) -> int:
     try:
         with interrupts_after():
             from prhea.checkpoint import CheckpointError
@@ -1131,13 +1137,14 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-def _watch_interrupts() -> list[int]:
-    """Make Ctrl-C stop the command whenever it comes, and note that it came (the list this
-    returns fills with each SIGINT). A KeyboardInterrupt raised while
-    Python runs a garbage-collector callback (JAX registers one) cannot propagate: Python
-    reports it as unraisable and goes on, and the command ran to its end. The hook sends
-    such an interrupt again, to whatever handles SIGINT then, from a thread of its own: sent
-    from inside the hook, it would be raised there and be swallowed in turn."""
+@contextlib.contextmanager
+def _watching_interrupts() -> Iterator[list[int]]:
+    """While active, Ctrl-C stops the command whenever it comes, and is noted in the list
+    given (one entry per SIGINT). A KeyboardInterrupt raised while Python runs a garbage
+    collector callback (JAX registers one) cannot propagate: Python reports it as
+    unraisable and goes on, and the command ran to its end. The hook sends such an
+    interrupt again, to whatever handles SIGINT then, from a thread of its own: sent from
+    inside the hook, it would be raised there and be swallowed in turn."""
     previous = sys.unraisablehook
     interrupts: list[int] = []
 
@@ -1152,8 +1159,11 @@ def _watch_interrupts() -> list[int]:
         signal.default_int_handler(signum, frame)
 
     sys.unraisablehook = hook
-    signal.signal(signal.SIGINT, on_sigint)
-    return interrupts
+    try:
+        with handling(on_sigint, (signal.SIGINT,)):
+            yield interrupts
+    finally:
+        sys.unraisablehook = previous
 
 
 def _one_line(exc: BaseException) -> str:
