@@ -3,6 +3,8 @@ the planners' env seeds, its trajectories replaying to their returns."""
 
 import json
 import signal
+import subprocess
+import sys
 import zipfile
 
 import numpy as np
@@ -168,3 +170,22 @@ def test_a_checkpoint_of_other_settings_is_refused(tmp_path):
     assert not train_ppo(env_id, 0, budget, tmp_path, progress=stop_early, overrides=overrides)
     with pytest.raises(CheckpointError, match="other settings \\(seed\\); remove it"):
         train_ppo(env_id, 1, budget, tmp_path, overrides=overrides)
+
+
+def test_a_ppo_job_on_a_task_the_zoo_does_not_tune_is_named(tmp_path):
+    grid = tmp_path / "g.toml"
+    grid.write_text(
+        "name = 'g'\ntasks = ['Pusher-v5', 'Hopper-v5']\nseeds = [0]\nepisodes = 1\n"
+        "[[algos]]\nname = 'ppo'\nalgo = 'ppo'\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-m", "prhea", "experiment", str(grid), "--status", "--out",
+         str(tmp_path / "exp")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    notes = [line for line in result.stderr.splitlines() if line.startswith("prhea: note:")]
+    assert notes == [
+        "prhea: note: RL Baselines3 Zoo has no PPO settings for Pusher-v5; its ppo jobs train "
+        "with Stable-Baselines3's defaults (n_steps 2048: budgets round up to it)"
+    ]

@@ -830,6 +830,18 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _say_ppo_defaults(jobs: list) -> None:
+    """A line for each task whose PPO jobs train with Stable-Baselines3's defaults: RL
+    Baselines3 Zoo tunes only the paper's tasks (`prhea.ppo.ZOO`)."""
+    from prhea.ppo import ZOO
+
+    for task in sorted({job.task for job in jobs if job.algo.kind == "ppo"} - set(ZOO)):
+        _say(
+            f"prhea: note: RL Baselines3 Zoo has no PPO settings for {task}; its ppo jobs "
+            "train with Stable-Baselines3's defaults (n_steps 2048: budgets round up to it)"
+        )
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
     from prhea.experiment import (
         check_out,
@@ -851,7 +863,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         env.close()
     out = args.out or Path("experiments") / grid.name
     check_out(out)
-    check_planners(select_jobs(jobs_of(grid), tuple(args.only)), action_dims)
+    jobs = select_jobs(jobs_of(grid), tuple(args.only))
+    check_planners(jobs, action_dims)
+    _say_ppo_defaults(jobs)
     if args.status:
         from prhea.experiment import grid_status
 
