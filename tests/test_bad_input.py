@@ -176,6 +176,18 @@ SWING = """<mujoco><worldbody><body><joint name="j" type="hinge" axis="0 1 0"/>
 <actuator><motor joint="j" ctrlrange="-1 1"/></actuator></mujoco>"""
 
 
+def run_users_task(folder, *args):
+    """The CLI run in `folder`, where a module of the user's registers their task."""
+    return subprocess.run(
+        [sys.executable, "-m", "prhea.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=folder,
+        env={**os.environ, "PYTHONPATH": str(folder)},
+    )
+
+
 def test_a_users_env_without_get_obs_is_one_line_before_any_planning(tmp_path):
     # a MujocoEnv of one's own that builds its observation inline, in step() and reset_model()
     xml = tmp_path / "swing.xml"
@@ -197,14 +209,7 @@ def test_a_users_env_without_get_obs_is_one_line_before_any_planning(tmp_path):
         "        return np.concatenate([self.data.qpos, self.data.qvel])\n"
         "gym.register('Swing-v0', entry_point=Swing, max_episode_steps=50)\n"
     )
-    result = subprocess.run(
-        [sys.executable, "-m", "prhea.cli", "play", "swing_task:Swing-v0", "--max-steps", "3"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-        env={**os.environ, "PYTHONPATH": str(tmp_path)},
-    )
+    result = run_users_task(tmp_path, "play", "swing_task:Swing-v0", "--max-steps", "3")
     assert result.returncode == 2, result.stderr
     assert result.stderr.startswith("prhea: error: ") and "Traceback" not in result.stderr
     assert "no _get_obs() method" in result.stderr
@@ -320,16 +325,19 @@ def test_ctrl_c_stops_a_command_whenever_it_comes(delay):
 
 
 @pytest.mark.parametrize(
-    ("spaces", "needle"),
+    ("observation_space", "action_space", "needle"),
     [
         (
-            "observation_space=gym.spaces.Dict({'x': gym.spaces.Box(-np.inf, np.inf, (2,))})",
+            "gym.spaces.Dict({'x': gym.spaces.Box(-np.inf, np.inf, (2,))})",
+            None,
             "has a Dict observation",
         ),
-        ("observation_space=gym.spaces.Box(-np.inf, np.inf, (2,))", "has a Discrete action"),
+        ("gym.spaces.Box(-1, 1, (2,))", "gym.spaces.Discrete(3)", "has a Discrete action"),
     ],
 )
-def test_a_users_env_whose_spaces_prhea_cannot_plan_is_one_line(tmp_path, spaces, needle):
+def test_a_users_env_whose_spaces_prhea_cannot_plan_is_one_line(
+    tmp_path, observation_space, action_space, needle
+):
     # goal-conditioned envs observe dicts; some envs act discretely
     xml = tmp_path / "swing.xml"
     xml.write_text(SWING)
@@ -339,23 +347,14 @@ def test_a_users_env_whose_spaces_prhea_cannot_plan_is_one_line(tmp_path, spaces
         "class Odd(MujocoEnv):\n"
         "    metadata = {'render_modes': ['rgb_array'], 'render_fps': 250}\n"
         "    def __init__(self, **kw):\n"
-        f"        super().__init__({str(xml)!r}, 2, {spaces}, **kw)\n"
-        "        if 'Discrete' in repr(self._needle):\n"
-        "            self.action_space = gym.spaces.Discrete(3)\n"
-        f"    _needle = {needle!r}\n"
-        "    def _get_obs(self):\n"
+        f"        super().__init__({str(xml)!r}, 2, observation_space={observation_space}, **kw)\n"
+        + (f"        self.action_space = {action_space}\n" if action_space else "")
+        + "    def _get_obs(self):\n"
         "        return np.concatenate([self.data.qpos, self.data.qvel])\n"
         "gym.register('Odd-v0', entry_point=Odd, max_episode_steps=50)\n"
     )
     for command in (["play", "odd_task:Odd-v0", "--max-steps", "3"], ["train", "odd_task:Odd-v0"]):
-        result = subprocess.run(
-            [sys.executable, "-m", "prhea.cli", *command],
-            capture_output=True,
-            text=True,
-            timeout=120,
-            cwd=tmp_path,
-            env={**os.environ, "PYTHONPATH": str(tmp_path)},
-        )
+        result = run_users_task(tmp_path, *command)
         assert result.returncode == 2, result.stderr
         assert "Traceback" not in result.stderr
         assert result.stderr.strip().splitlines() == [
