@@ -167,7 +167,7 @@ class Job:
 
     def env_files(self) -> dict[str, str]:
         """The SHA-256 of the model files its env kwargs name (`xml_file`)."""
-        from prhea.sim.mujoco import env_files
+        from prhea.sim.userenv import env_files
 
         return env_files(self.env_kwargs)
 

@@ -48,7 +48,7 @@ from prhea.planner import Planner, PlanResult, available_memory
 from prhea.play import check_reward, episode_limit
 from prhea.prior import LearnedPrior
 from prhea.sim import make_env, make_forward_model
-from prhea.sim.mujoco import env_files
+from prhea.sim.userenv import env_files
 from prhea.stopping import handling
 
 # Draw curve.png when the run stops and, while it runs, every this many seconds: the first

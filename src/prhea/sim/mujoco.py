@@ -20,13 +20,11 @@ it beside the full physics state, so rollouts match `env.step` to round-off.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import warnings
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -36,6 +34,7 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
 from prhea.mlp import GaussianMLPPolicy
 from prhea.sim.tasks import PAPER_TASKS, Field, Record, Task
+from prhea.sim.userenv import resolve_env_kwargs, unplannable
 
 FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
 MAX_THREADS = 256  # the native kernel's limit
@@ -68,34 +67,6 @@ SUPPORTED = (
 )
 
 
-# Keyword arguments of Gymnasium's MuJoCo envs that name a file the physics comes from
-FILE_KWARGS = ("xml_file",)
-
-
-def resolve_env_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """`kwargs` with a relative model file that exists here made absolute: Gymnasium looks
-    for a bare file name among its own assets, not where the command runs."""
-    resolved = dict(kwargs)
-    for key in FILE_KWARGS:
-        value = resolved.get(key)
-        if isinstance(value, str) and not os.path.isabs(value) and os.path.isfile(value):
-            resolved[key] = os.path.abspath(value)
-    return resolved
-
-
-def env_files(kwargs: dict[str, Any]) -> dict[str, str]:
-    """The SHA-256 of each model file that `kwargs` name ("missing" if it is not there), so
-    that a run or a grid job notices the file edited in place under the same name."""
-    files = {}
-    for key, value in resolve_env_kwargs(kwargs).items():
-        if key in FILE_KWARGS and isinstance(value, str):
-            try:
-                files[key] = hashlib.sha256(Path(value).read_bytes()).hexdigest()
-            except OSError:
-                files[key] = "missing"
-    return files
-
-
 def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     """`gymnasium.make(env_id)`, with one clear error for ids that prhea cannot plan on."""
     kwargs = resolve_env_kwargs(kwargs)
@@ -121,21 +92,10 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     if not isinstance(env.unwrapped, MujocoEnv):
         env.close()
         raise UnsupportedEnvError(f"{env_id!r} has no MuJoCo state; {SUPPORTED}")
-    for kind, space in (("action", env.action_space), ("observation", env.observation_space)):
-        if not isinstance(space, gym.spaces.Box):
-            env.close()
-            raise UnsupportedEnvError(
-                f"{env_id!r} has a {type(space).__name__} {kind} space; prhea plans "
-                "continuous actions and learns from flat observations (Box spaces)"
-            )
-    if kwargs:  # values that gymnasium.make takes but the first reset chokes on
-        try:
-            env.reset(seed=0)
-        except Exception as exc:
-            env.close()
-            given = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
-            message = " ".join(f"{type(exc).__name__}: {exc}".split())
-            raise UnsupportedEnvError(f"cannot reset {env_id} with {given} ({message})") from None
+    problem = unplannable(env, env_id, kwargs)
+    if problem is not None:
+        env.close()
+        raise UnsupportedEnvError(problem)
     return env
 
 

@@ -1,0 +1,57 @@
+"""What prhea needs of an env it is given (`make_env`): Box spaces, keyword arguments it
+resets with, and model files made absolute where they exist here and fingerprinted, so
+that a run or a grid job notices its model file edited in place."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+# Keyword arguments of Gymnasium's MuJoCo envs that name a file the physics comes from
+FILE_KWARGS = ("xml_file",)
+
+
+def resolve_env_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """`kwargs` with a relative model file that exists here made absolute: Gymnasium looks
+    for a bare file name among its own assets, not where the command runs."""
+    resolved = dict(kwargs)
+    for key in FILE_KWARGS:
+        value = resolved.get(key)
+        if isinstance(value, str) and not os.path.isabs(value) and os.path.isfile(value):
+            resolved[key] = os.path.abspath(value)
+    return resolved
+
+
+def env_files(kwargs: dict[str, Any]) -> dict[str, str]:
+    """The SHA-256 of each model file that `kwargs` name ("missing" if it is not there), so
+    that a run or a grid job notices the file edited in place under the same name."""
+    files = {}
+    for key, value in resolve_env_kwargs(kwargs).items():
+        if key in FILE_KWARGS and isinstance(value, str):
+            try:
+                files[key] = hashlib.sha256(Path(value).read_bytes()).hexdigest()
+            except OSError:
+                files[key] = "missing"
+    return files
+
+
+def unplannable(env: gym.Env, env_id: str, kwargs: dict[str, Any]) -> str | None:
+    """Why prhea cannot plan on `env`, made from `env_id` with `kwargs`; None if it can."""
+    for kind, space in (("action", env.action_space), ("observation", env.observation_space)):
+        if not isinstance(space, gym.spaces.Box):
+            return (
+                f"{env_id!r} has a {type(space).__name__} {kind} space; prhea plans "
+                "continuous actions and learns from flat observations (Box spaces)"
+            )
+    if kwargs:  # values that gymnasium.make takes but the first reset chokes on
+        try:
+            env.reset(seed=0)
+        except Exception as exc:
+            given = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
+            message = " ".join(f"{type(exc).__name__}: {exc}".split())
+            return f"cannot reset {env_id} with {given} ({message})"
+    return None
