@@ -159,3 +159,23 @@ def test_a_model_file_edited_in_place_is_noticed_by_a_grid_and_a_resume(tmp_path
     resumed = cli("train", "--resume", "run", "--budget", "600", "--no-progress")
     assert resumed.returncode == 2 and "Traceback" not in resumed.stderr
     assert "run trained with xml_file 'my_hopper.xml', which was edited" in resumed.stderr
+
+
+def test_bench_of_a_checkpoint_times_the_env_and_optimiser_it_trained_with(tmp_path):
+    # frame_skip 5: without the run's env kwargs, bench timed the default env (frame_skip 4)
+    out = tmp_path / "run"
+    trained = run_cli(
+        "train", "Swimmer-v5", "--env-kwargs", "frame_skip:5", "--optimizer", "mppi",
+        "--budget", "300", "--horizon", "3", "--replay-start", "20", "--out", str(out),
+        "--no-progress",
+    )  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    result = run_cli(
+        "bench", "Swimmer-v5", "--checkpoint", str(out), "--states", "1", "--generations", "1",
+        "--threads", "1", "--json",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["optimizer"] == "mppi"
+    assert "timing in the env the networks trained in (--env-kwargs frame_skip:5)" in (
+        result.stderr
+    )

@@ -945,6 +945,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise UsageError("--cycles: only with --training RUN_DIR")
     if args.generations is None:
         args.generations = 5 if args.checkpoint else 20
+    if args.checkpoint is not None:  # time the planner as `play --checkpoint` plays it
+        _plan_as_trained(args)
+        if not args.env_kwargs:
+            from prhea.checkpoint import env_kwargs_options, load_for, trained_env_kwargs
+
+            args.env_kwargs = trained_env_kwargs(load_for(args.checkpoint, args.env_id)[0])
+            if args.env_kwargs:
+                shown = " ".join(env_kwargs_options(args.env_kwargs))
+                _say(f"prhea: timing in the env the networks trained in (--env-kwargs {shown})")
     skip = ("horizon", "generations", "population_size")
     options = {k: v for k, v in _planner_fields(args).items() if k not in skip}
     # makes the env: an unknown id or keyword fails here too, before the bar is drawn
