@@ -361,3 +361,36 @@ def test_a_users_env_whose_spaces_prhea_cannot_plan_is_one_line(
             f"prhea: error: 'odd_task:Odd-v0' {needle} space; prhea plans continuous actions "
             "and learns from flat observations (Box spaces)"
         ]
+
+
+def test_a_users_env_with_python_state_is_one_line(tmp_path):
+    # reset_model sets an attribute that step() reads: prhea's copies carry MjData only
+    xml = tmp_path / "swing.xml"
+    xml.write_text(SWING)
+    (tmp_path / "counted.py").write_text(
+        "import numpy as np, gymnasium as gym\n"
+        "from gymnasium.envs.mujoco.mujoco_env import MujocoEnv\n"
+        "class Counted(MujocoEnv):\n"
+        "    metadata = {'render_modes': ['rgb_array'], 'render_fps': 250}\n"
+        "    def __init__(self, **kw):\n"
+        f"        super().__init__({str(xml)!r}, 2, observation_space=gym.spaces.Box(\n"
+        "            -np.inf, np.inf, (2,)), **kw)\n"
+        "    def _get_obs(self):\n"
+        "        return np.concatenate([self.data.qpos, self.data.qvel])\n"
+        "    def step(self, a):\n"
+        "        self.do_simulation(a, self.frame_skip)\n"
+        "        self.steps += 1\n"
+        "        return self._get_obs(), 1.0, False, False, {}\n"
+        "    def reset_model(self):\n"
+        "        self.steps = 0\n"
+        "        return self._get_obs()\n"
+        "gym.register('Counted-v0', entry_point=Counted, max_episode_steps=50)\n"
+    )
+    result = run_users_task(tmp_path, "play", "counted:Counted-v0", "--max-steps", "3")
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert result.stderr.strip().splitlines()[-1] == (
+        "prhea: error: Counted-v0: its step() failed on prhea's copy of the env "
+        "(AttributeError: 'Counted' object has no attribute 'steps'); a copy carries the "
+        "MjData state only, not Python attributes that reset() or step() keep (a step "
+        "counter, say)"
+    )

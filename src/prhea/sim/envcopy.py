@@ -157,7 +157,7 @@ class EnvCopyModel(ForwardModel):
             while (i := next_sequence()) < m:
                 mujoco.mj_copyData(env.data, env.model, states[i])
                 for t in range(k):
-                    observation, reward, terminated, _, _ = env.step(actions[i, t])
+                    observation, reward, terminated, _, _ = self._step(env, actions[i, t])
                     rec["obs"][i, t] = np.asarray(observation).ravel()
                     rec["reward"][i, t] = reward
                     rec["terminated"][i, t] = terminated
@@ -168,6 +168,19 @@ class EnvCopyModel(ForwardModel):
 
         run_workers(self._pool, work, self.threads)
         return new_states, rec
+
+    def _step(self, env: Any, action: np.ndarray) -> tuple:
+        """The copy's own `step`; its failure is the env's, said in one line."""
+        try:
+            return env.step(action)
+        except Exception as exc:
+            name = self.env.spec.id if self.env.spec else type(self.env).__name__
+            message = " ".join(f"{type(exc).__name__}: {exc}".split())
+            raise UnsupportedEnvError(
+                f"{name}: its step() failed on prhea's copy of the env ({message}); a copy "
+                "carries the MjData state only, not Python attributes that reset() or step() "
+                "keep (a step counter, say)"
+            ) from None
 
     def close(self) -> None:
         super().close()
