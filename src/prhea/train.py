@@ -339,7 +339,8 @@ class Trainer:
             raise checkpoint.CheckpointError(
                 f"{run_dir} has no readable config.json ({exc})"
             ) from None
-        _check_env_files(run_dir, payload.get("env_files"), saved.get("env_kwargs") or {})
+        if isinstance(saved, dict):  # (anything else is refused as an invalid config below)
+            _check_env_files(run_dir, payload.get("env_files"), saved.get("env_kwargs") or {})
         try:
             ran_with = TrainConfig(**saved).total_budget
             if budget is not None:
