@@ -329,7 +329,8 @@ def test_time_left_weighs_ppo_training_by_its_own_wall_time_per_step(tmp_path):
 @pytest.mark.parametrize(
     ("seconds", "text"),
     [(math.nan, "?"), (4.4, "4 s"), (89.4, "89 s"), (90, "2 min"), (5399, "90 min"),
-     (5400, "1 h 30 min"), (11_100, "3 h 05 min"), (math.inf, "?"), (-3, "0 s")],
+     (5400, "1 h 30 min"), (11_100, "3 h 05 min"), (math.inf, "?"), (-3, "0 s"),
+     (359_999, "100 h 00 min"), (360_000, "4 days"), (1.4e16, "4.4e+08 years")],
 )  # fmt: skip
 def test_time_left_reads_like_a_duration(seconds, text):
     from prhea.experiment import duration_text

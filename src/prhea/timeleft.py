@@ -256,10 +256,13 @@ def time_left_at(left: dict[str, float], rate: float, slots: int) -> float:
 
 
 def duration_text(seconds: float) -> str:
-    """A time as a person reads it: 40 s, 25 min, 3 h 05 min; "?" for NaN."""
+    """A time as a person reads it: 40 s, 25 min, 3 h 05 min, 12 days; "?" for NaN."""
     if not math.isfinite(seconds):
         return "?"
     seconds = max(seconds, 0.0)
+    if seconds >= 100 * 3600:
+        days = seconds / 86400
+        return f"{days:.0f} days" if days < 3650 else f"{days / 365.25:.2g} years"
     if seconds < 90:
         return f"{seconds:.0f} s"
     if seconds < 5400:
