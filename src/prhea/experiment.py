@@ -418,8 +418,8 @@ def check_planners(jobs: list[Job], action_dims: dict[str, int]) -> None:
     for job in jobs:
         configs = [] if job.algo.kind == "ppo" else [job.planner_config()]
         if job.algo.kind == "prhea":
-            train = {**job.algo.planner, **job.algo.train}
-            configs.append(TrainConfig(env_id=job.task, **train).planner_config())
+            train = TrainConfig(env_id=job.task, **job.algo.train_settings())
+            configs.append(train.planner_config())
         for config in configs:
             try:
                 population_size(config, action_dims[job.task])

@@ -104,6 +104,11 @@ class Algo:
     """The env seed of evaluation episode 0 per task id ("*": every task); episode i resets
     with it + i. Default: 10000 x (seed + 1)."""
 
+    def train_settings(self) -> dict[str, Any]:
+        """The TrainConfig fields p-RHEA trains with: the planner table sets the optimiser
+        for training too, and the train table overrides it."""
+        return {**self.planner, **self.train}
+
 
 @dataclass(frozen=True)
 class Grid:
@@ -429,7 +434,7 @@ def _check_settings(r: _Reader, algo: Algo, task: str) -> None:
         raise r.error(f"train.{owned[0]} is the job's own; set it on the algorithm")
     for key, cls, build in (
         ("planner", PlannerConfig, lambda: Job(task, algo, 0, 1, None).planner_config()),
-        ("train", TrainConfig, lambda: TrainConfig(env_id=task, **{**algo.planner, **algo.train})),
+        ("train", TrainConfig, lambda: TrainConfig(env_id=task, **algo.train_settings())),
     ):
         fields = {f.name: f for f in dataclasses.fields(cls)}
         for name, value in getattr(algo, key).items():

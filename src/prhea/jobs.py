@@ -54,14 +54,12 @@ class PRHEAKind:
             # a grid given another budget for the job goes on (or stops) at that one
             trainer = Trainer.resume(run_dir, threads, budget=job.budget)
         else:
-            # the planner table sets the optimiser for training too; train overrides it
-            settings = {**job.algo.planner, **job.algo.train}
             config = TrainConfig(
                 env_id=job.task,
                 seed=job.seed,
                 budget=job.budget,
                 env_kwargs=job.env_kwargs,
-                **settings,
+                **job.algo.train_settings(),
             )
             trainer = Trainer.create(config, run_dir, threads)
         counters = trainer.run()
