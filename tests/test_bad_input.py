@@ -71,6 +71,11 @@ def run_cli(*args):
             ["play", "Hopper-v5", "--env-kwargs", "reset_noise_scale:nan", "--max-steps", "1"],
             "cannot reset Hopper-v5 with reset_noise_scale='nan' (TypeError",
         ),
+        # MuJoCo steps no physics for nstep < 1: every step would return the start state
+        (
+            ["play", "Hopper-v5", "--env-kwargs", "frame_skip:-1", "--max-steps", "1"],
+            "Hopper-v5's frame_skip is -1; it must be a whole number >= 1",
+        ),
     ],
 )
 def test_cli_bad_input_is_one_line_and_exit_2(args, needle):
@@ -303,6 +308,26 @@ def test_a_grid_whose_elites_fill_a_tasks_population_is_refused_before_any_job(t
         "experiment", str(grid), "--out", str(tmp_path / "exp"), "--status", "--only", "Hopper*"
     )
     assert hopper.returncode == 0, hopper.stderr
+
+
+def test_a_grid_whose_planner_would_not_fit_in_memory_is_refused_before_any_job(tmp_path):
+    # the grid's H = 2000 planner (about 60 MiB of rollout buffers on Hopper) against
+    # 32 MiB of free memory: refused when the grid loads, not hours later when the job runs
+    grid = tmp_path / "g.toml"
+    grid.write_text(
+        "name = 'g'\ntasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 1\n"
+        "[[algos]]\nname = 'big'\nalgo = 'rhea'\nhorizon = 2000\ngenerations = 1\n"
+        "[[algos]]\nname = 'small'\nalgo = 'rhea'\nhorizon = 5\ngenerations = 1\n"
+    )
+    env = {**os.environ, "PRHEA_MEMORY_LIMIT": str(32 * 2**20)}
+    command = [sys.executable, "-m", "prhea.cli", "experiment", str(grid), "--status"]
+    command += ["--out", str(tmp_path / "exp")]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120, env=env)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("prhea: error: Hopper-v5/big/seed0: H=2000, NP=") and "GiB" in line
+    small = subprocess.run([*command, "--only", "*/small/*"], capture_output=True, env=env)
+    assert small.returncode == 0, small.stderr
 
 
 @pytest.mark.parametrize("delay", [0.3, 1.0, 1.6, 2.4, 4.0])

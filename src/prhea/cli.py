@@ -856,15 +856,12 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.status and (args.force or args.ray is not None):
         raise UsageError(f"--status runs nothing: drop {'--force' if args.force else '--ray'}")
     grid = load_grid(args.grid)
-    action_dims = {}
     for task in grid.tasks:  # bad ids fail here, first
-        env = make_env(task, **grid.env_kwargs.get(task, {}))
-        action_dims[task] = int(np.prod(env.action_space.shape))
-        env.close()
+        make_env(task, **grid.env_kwargs.get(task, {})).close()
     out = args.out or Path("experiments") / grid.name
     check_out(out)
     jobs = select_jobs(jobs_of(grid), tuple(args.only))
-    check_planners(jobs, action_dims)
+    check_planners(jobs, grid.env_kwargs)
     _say_ppo_defaults(jobs)
     if args.status:
         from prhea.experiment import grid_status

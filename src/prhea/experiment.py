@@ -407,24 +407,39 @@ def check_out(out: Path) -> None:
         )
 
 
-def check_planners(jobs: list[Job], action_dims: dict[str, int]) -> None:
-    """Refuse, before any job runs, a planner that cannot be built on its task (given the
-    tasks' action sizes): the one a job plays with, and p-RHEA's training one. An
-    optimiser's elites at or above the population size is the case, as NP follows each
-    task's action size."""
-    from prhea.planner import population_size
-    from prhea.train import TrainConfig
+def check_planners(jobs: list[Job], env_kwargs: dict[str, dict[str, Any]]) -> None:
+    """Refuse, before any job runs, a planner that cannot be built on its task (the one a
+    job plays with, and p-RHEA's training one), as `Planner` would refuse it once the job
+    runs: elites at or above the population size, which follows each task's action size,
+    or a cycle (or p-RHEA's replay buffer) that would not fit in the free memory.
+    `env_kwargs` are the grid's, by task."""
+    from prhea.config import MemoryBoundError
+    from prhea.planner import check_memory, population_size
+    from prhea.sim import make_env, make_forward_model
+    from prhea.train import TrainConfig, check_buffer_memory
 
+    by_task: dict[str, list[tuple[str, Any, int]]] = {}
     for job in jobs:
-        configs = [] if job.algo.kind == "ppo" else [job.planner_config()]
+        configs = [] if job.algo.kind == "ppo" else [(job.planner_config(), 0)]
         if job.algo.kind == "prhea":
             train = TrainConfig(env_id=job.task, **job.algo.train_settings())
-            configs.append(train.planner_config())
-        for config in configs:
-            try:
-                population_size(config, action_dims[job.task])
-            except PlannerSettingsError as exc:
-                raise ExperimentError(f"{job.key}: {exc}") from None
+            configs.append((train.planner_config(), train.buffer_size))
+        by_task.setdefault(job.task, []).extend((job.key, c, b) for c, b in configs)
+    for task, checks in by_task.items():
+        env = make_env(task, **env_kwargs.get(task, {}))
+        model = make_forward_model(env, 1)
+        try:
+            for key, config, buffer_size in checks:
+                try:
+                    size = population_size(config, model.action_dim)
+                    dim = (config.knots or config.horizon) * model.action_dim
+                    check_memory(config, model, dim, size)
+                    check_buffer_memory(buffer_size, model.obs_dim, model.action_dim)
+                except (PlannerSettingsError, MemoryBoundError) as exc:
+                    raise ExperimentError(f"{key}: {exc}") from None
+        finally:
+            model.close()
+            env.close()
 
 
 def run_experiment(

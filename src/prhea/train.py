@@ -205,6 +205,17 @@ def _stop_on_signals() -> Iterator[Callable[[], bool]]:
         yield lambda: flag["stop"]
 
 
+def check_buffer_memory(buffer_size: int, obs_dim: int, action_dim: int) -> None:
+    """Refuse a replay buffer (float32 observations, actions and value targets) that would
+    not fit in the free memory."""
+    needed = 4 * buffer_size * (obs_dim + action_dim + 1)
+    if needed > available_memory():
+        raise MemoryBoundError(
+            f"a replay buffer of {buffer_size} samples needs {needed / 2**30:.1f} GiB, more "
+            f"than the {available_memory() / 2**30:.1f} GiB free; lower --buffer-size"
+        )
+
+
 class Trainer:
     """One training run in `run_dir`: `Trainer.create(...)` or `Trainer.resume(...)`."""
 
@@ -238,16 +249,13 @@ class Trainer:
             self.model.close()
             self.env.close()
             raise
-        needed = 4 * config.buffer_size * (self.obs_dim + self.action_dim + 1)  # float32
-        if needed > available_memory():
+        try:
+            check_buffer_memory(config.buffer_size, self.obs_dim, self.action_dim)
+        except MemoryBoundError:
             self.model.close()
             self.learner.close()
             self.env.close()
-            raise MemoryBoundError(
-                f"a replay buffer of {config.buffer_size} samples needs {needed / 2**30:.1f} "
-                f"GiB, more than the {available_memory() / 2**30:.1f} GiB free; lower "
-                "--buffer-size"
-            )
+            raise
         self.buffer = ReplayBuffer(config.buffer_size, self.obs_dim, self.action_dim)
         self.counters = Counters()
         self.prior = LearnedPrior(

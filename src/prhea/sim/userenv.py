@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 
 # Keyword arguments of Gymnasium's MuJoCo envs that name a file the physics comes from
 FILE_KWARGS = ("xml_file",)
@@ -47,6 +48,10 @@ def unplannable(env: gym.Env, env_id: str, kwargs: dict[str, Any]) -> str | None
                 f"{env_id!r} has a {type(space).__name__} {kind} space; prhea plans "
                 "continuous actions and learns from flat observations (Box spaces)"
             )
+    frame_skip = getattr(env.unwrapped, "frame_skip", 1)
+    if not isinstance(frame_skip, int | np.integer) or frame_skip < 1:
+        # MuJoCo runs no physics for nstep < 1: every step would return the start state
+        return f"{env_id}'s frame_skip is {frame_skip!r}; it must be a whole number >= 1"
     if kwargs:  # values that gymnasium.make takes but the first reset chokes on
         try:
             env.reset(seed=0)
