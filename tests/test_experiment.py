@@ -66,7 +66,7 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     assert moved.returncode == 0, moved.stderr
     assert (elsewhere / "tables.md").read_text() == table
     # a grid stopped in a job's second episode: the report shows what that job played
-    from prhea.report import load_results, tables, unfinished_jobs
+    from prhea.report import ReportError, load_results, tables, unfinished_jobs
 
     stopped = tmp_path / "stopped"  # a copy: the checks below use the finished grid
     shutil.copytree(out, stopped)
@@ -79,6 +79,10 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     (stopped / "Hopper-v5" / "prhea-h20" / "seed0" / "results.json").unlink()
     text = tables(load_results(stopped), unfinished=unfinished_jobs(stopped))
     assert "| not finished yet (2 jobs; 3 of 4 episodes so far: " in text
+    for path in stopped.glob("*/*/seed*/results.json"):  # no job finished: a report says so
+        path.unlink()
+    with pytest.raises(ReportError, match=r"its 4 jobs have played \d+ evaluation episodes so"):
+        load_results(stopped)
     for figure in ("scores.png", "budget.png", "curves.png", "reward_trace.png"):
         assert (elsewhere / figure).stat().st_size > 0
     assert (out / "curves.png").stat().st_size > 0

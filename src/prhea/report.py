@@ -85,6 +85,15 @@ def load_results(experiment: Path) -> list[dict]:
     if not results:
         if not Path(experiment).is_dir():
             raise ReportError(f"{experiment} does not exist; give an experiment directory")
+        unfinished = unfinished_jobs(experiment)
+        if unfinished:  # a grid that has run, none of whose jobs has finished yet
+            played = sum(len(job["episodes_done"]) for job in unfinished)
+            raise ReportError(
+                f"{experiment} holds no finished job yet: its {len(unfinished)} jobs have "
+                f"played {played} evaluation episode{'s' * (played != 1)} so far; a report "
+                "needs one job finished (`prhea experiment GRID --status` shows where they "
+                "stand)"
+            )
         raise ReportError(f"{experiment} holds no finished jobs (no */*/seed*/results.json)")
     return results
 
