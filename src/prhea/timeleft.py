@@ -20,7 +20,7 @@ import numpy as np
 
 from prhea.config import default_budget
 from prhea.grid import Job
-from prhea.optim.cmaes import paper_population_size
+from prhea.planner import population_size
 from prhea.play import episode_limit
 
 
@@ -80,7 +80,7 @@ def job_cost(job: Job) -> JobCost:
         episode_bound = limit
     else:
         config = job.planner_config()
-        population = config.population_size or paper_population_size(config.horizon * action_dim)
+        population = population_size(config, action_dim)
         episode_bound = limit * config.generations * population * config.horizon
     return JobCost(job.budget, episode_bound, job.episodes)
 
