@@ -302,6 +302,27 @@ def test_time_left_from_the_jobs_files(tmp_path):
     assert time_left.seconds(slots=2) == 0.0  # all finished
 
 
+def test_time_left_expects_an_unplayed_planner_to_use_the_share_its_task_uses(tmp_path):
+    from prhea.experiment import Algo, Job, TimeLeft
+
+    # Hopper's RHEA H=5 episodes are bounded by 10 x 2 x 12 x 5 = 1200 steps, H=10's by
+    # 10 x 2 x 14 x 10 = 2800 (NP = 4 + floor(3 ln 30) = 14)
+    short = Job("Hopper-v5", Algo("h5", "rhea", horizon=5, generations=2), 0, 1, 10)
+    long = Job("Hopper-v5", Algo("h10", "rhea", horizon=10, generations=2), 0, 2, 10)
+    ppo = Job("Hopper-v5", Algo("ppo", "ppo", budget={"*": 1000}), 0, 1, 10)
+    swimmer = Job("Swimmer-v5", Algo("h10", "rhea", horizon=10, generations=2), 0, 1, 10)
+    time_left = TimeLeft([short, long, ppo, swimmer], tmp_path)
+    bounds = {job.key: time_left.costs[job.key].episode_bound for job in (long, swimmer)}
+    assert bounds[long.key] == 2800
+    (tmp_path / short.key / "episodes").mkdir(parents=True)
+    episode = {"sim_steps": 300, "wall_s": 10.0}  # it fell: a quarter of its bound
+    (tmp_path / short.key / "episodes" / "episode0.json").write_text(json.dumps(episode))
+    expected = {row[0].key: row[2] for row in time_left.jobs_files()}
+    assert expected[long.key] == pytest.approx(0.25 * 2800)  # per episode: 700 steps
+    assert expected[ppo.key] == 10  # PPO plays one env step per step, as bounded
+    assert expected[swimmer.key] == bounds[swimmer.key]  # another task: its whole bound
+
+
 def test_time_left_weighs_ppo_training_by_its_own_wall_time_per_step(tmp_path):
     from prhea.experiment import Algo, Job, TimeLeft
     from prhea.timeleft import PPO_STEP_SECONDS

@@ -151,12 +151,15 @@ class TimeLeft:
     Work is counted in seconds of raw MuJoCo on one core: simulator steps times the task's
     measured cost per step, so that a Humanoid step weighs more than a Swimmer step. An
     evaluation episode not yet played is expected to cost what the finished episodes of the
-    same task and algorithm cost on average (Hopper's RHEA episodes end early), else its
-    full-length bound. The speed is the work the jobs' files record per second of their wall
-    time, one job at a time; it is steadier than the rate of the last minutes, which moves in
-    steps of whole training or evaluation episodes. The time left is the work left at that
-    speed on each of `slots` workers, but no less than the largest job's work left on one,
-    which is how a grid ends.
+    same task and algorithm cost on average (Hopper's RHEA episodes end early). Before
+    there are any, a planner's episode is expected to use the same share of its bound
+    (limit x NG x NP x H) as the task's other planners' episodes, the largest such share
+    (Humanoid's RHEA H=20 episodes fall within about 90 of their 1000 steps, and simulate
+    7% of their bound), else its full-length bound. The speed is the work the jobs' files
+    record per second of their wall time, one job at a time; it is steadier than the rate
+    of the last minutes, which moves in steps of whole training or evaluation episodes.
+    The time left is the work left at that speed on each of `slots` workers, but no less
+    than the largest job's work left on one, which is how a grid ends.
 
     PPO's training steps cost mostly network updates, not physics: each weighs the wall
     seconds a PPO training step has taken in this grid so far, converted into work at the
@@ -221,12 +224,23 @@ class TimeLeft:
         """Each job, its files, and the steps its unplayed episodes are expected to cost."""
         files = {job.key: self.files(job) for job in self.jobs}
         played: dict[tuple[str, str], list[int]] = {}
+        used: dict[tuple[str, str], list[float]] = {}  # planners': steps / their bound
         for job in self.jobs:
-            played.setdefault((job.task, job.algo.name), []).extend(files[job.key].played)
+            key, steps = (job.task, job.algo.name), files[job.key].played
+            played.setdefault(key, []).extend(steps)
+            if job.algo.kind != "ppo" and steps:
+                bound = self.costs[job.key].episode_bound
+                used.setdefault(key, []).extend(s / bound for s in steps)
         rows = []
         for job in self.jobs:
-            seen = played[(job.task, job.algo.name)]
-            per_episode = float(np.mean(seen)) if seen else self.costs[job.key].episode_bound
+            seen, bound = played[(job.task, job.algo.name)], self.costs[job.key].episode_bound
+            others = [np.mean(f) for (task, _), f in used.items() if task == job.task]
+            if seen:
+                per_episode = float(np.mean(seen))
+            elif job.algo.kind != "ppo" and others:  # as much of its bound as the most
+                per_episode = bound * float(max(others))  # of the task's other planners
+            else:
+                per_episode = float(bound)
             rows.append((job, files[job.key], per_episode))
         return rows
 
