@@ -1,6 +1,8 @@
 """The optimiser interface, for every optimiser: bounds, injection, the generator, unasked
 solutions, carries; iCEM, MPPI and predictive sampling's own rules; control parametrisation."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -31,6 +33,21 @@ def test_asks_within_bounds_with_injected_rows_verbatim(name):
     assert x.shape[1] == 6 and 2 <= len(x) <= 10
     np.testing.assert_array_equal(x[0], injected[0])
     assert np.all(x >= -1) and np.all(x <= 2)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_injected_rows_are_told_without_warnings(name):
+    # the warm start injected every cycle: pycma warned "orphanated injected solution ...
+    # could be a bug" when the injected rows came back to it with the unit map's round-off
+    optimizer, rng = make_optimizer(name), np.random.default_rng(0)
+    injected = np.random.default_rng(1).uniform(-1, 2, (2, 6))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for _ in range(3):
+            state = optimizer.init(problem(generations=4), {})
+            for generation in range(4):
+                x, state = optimizer.ask(state, rng, injected if generation == 0 else None)
+                state = optimizer.tell(state, x, sphere(x))
 
 
 @pytest.mark.parametrize("name", NAMES)

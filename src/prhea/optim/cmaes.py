@@ -211,6 +211,9 @@ class PyCMAState:
     box: Box
     es: Any
     randn: _Randn
+    # the rows `ask` injected, as returned and as pycma asked them (its archive's keys,
+    # which differ from the injected rows by round-off): `tell` gives pycma its own back
+    injected: tuple[np.ndarray, list[np.ndarray]] | None = None
 
 
 class _Randn:
@@ -276,8 +279,11 @@ class PyCMA:
         if injected is not None:
             injected = np.atleast_2d(np.asarray(injected, dtype=np.float64))
             state.es.inject(list(state.box.to_unit(injected)), force=True)
-        x = state.box.from_unit(np.array(state.es.ask()))
-        return with_injected(x, injected), state  # verbatim: undo the unit map's round-off
+        unit = state.es.ask()
+        x = with_injected(state.box.from_unit(np.array(unit)), injected)
+        if injected is not None:  # verbatim: undo the unit map's round-off
+            state.injected = (x[: len(injected)].copy(), unit[: len(injected)])
+        return x, state
 
     def tell(
         self, state: PyCMAState, solutions: np.ndarray, fitness: np.ndarray, asked: bool = True
@@ -298,6 +304,12 @@ class PyCMA:
             unit = state.es.ask()
         else:
             unit = list(state.box.to_unit(solutions))
+            if state.injected is not None:  # told as pycma asked them: it knows them so
+                rows, asked_unit = state.injected
+                for i, row in enumerate(rows[: len(unit)]):
+                    if np.array_equal(solutions[i], row):
+                        unit[i] = asked_unit[i]
+        state.injected = None
         fitness = np.where(np.isnan(fitness), -np.inf, np.asarray(fitness, dtype=np.float64))
         # pycma minimises and dislikes infinities: map -inf to a very bad finite value.
         cost = np.where(np.isfinite(fitness), -fitness, 1e300)
