@@ -111,6 +111,8 @@ def test_bench_of_a_corrupt_training_run_names_the_run(tmp_path):
         "train", "InvertedPendulum-v5", "--budget", "2000", "--out", str(run), "--no-progress"
     )
     assert trained.returncode == 0, trained.stderr
+    # 2000 simulator steps execute a few dozen actions: the networks never learned
+    assert "note: learning never started: it waits for 5000 samples" in trained.stderr
     data = (run / "checkpoint.npz").read_bytes()
     (run / "checkpoint.npz").write_bytes(data[: len(data) // 2])
     result = run_cli("bench", "InvertedPendulum-v5", "--training", str(run), "--cycles", "2")
@@ -301,7 +303,8 @@ def test_a_grid_whose_elites_fill_a_tasks_population_is_refused_before_any_job(t
         assert result.returncode == 2 and "Traceback" not in result.stderr
         assert result.stderr.strip().splitlines() == [
             "prhea: error: InvertedPendulum-v5/p/seed0: elites (10) must be below the "
-            "population size (8 here): with as many elites as samples, icem selects nothing"
+            "population size (8 here): with as many elites as samples, icem selects nothing; "
+            "raise the population size or lower the elites"
         ]
     assert not (tmp_path / "exp").exists()
     hopper = run_cli(

@@ -1,6 +1,7 @@
 """`prhea experiment` and `prhea report` on a tiny grid."""
 
 import contextlib
+import csv
 import json
 import math
 import os
@@ -61,6 +62,18 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     row = next(line for line in job_time if line.startswith("| Hopper-v5 |"))
     assert row.count(", 2 jobs") == 2 and "training), 2 jobs" in row  # p-RHEA trained
     assert "### Hopper-v5" in table  # the budget table: steps per executed action
+    rows = list(csv.DictReader((out / "summary.csv").open()))  # the same, for a reader's tools
+    assert [(r["task"], r["algo"], r["seeds"], r["episodes"]) for r in rows] == [
+        ("Hopper-v5", "rhea-h20", "0 1", "4"),
+        ("Hopper-v5", "prhea-h20", "0 1", "4"),
+    ]
+    for row in rows:
+        played = [
+            json.loads((out / "Hopper-v5" / row["algo"] / f"seed{s}" / "results.json").read_text())
+            for s in (0, 1)
+        ]
+        returns = [e["return"] for r in played for e in r["episodes"]]
+        assert float(row["return_mean"]) == pytest.approx(np.mean(returns), rel=1e-5)
     elsewhere = tmp_path / "docs" / "results"
     moved = run_cli("report", str(out), "--out", str(elsewhere), "--no-videos")
     assert moved.returncode == 0, moved.stderr
@@ -536,11 +549,12 @@ def test_status_says_where_each_job_stands(tmp_path):
 
     algo = Algo("r", "rhea", horizon=5, generations=2)
     grid = Grid("g", ("Hopper-v5",), (algo,), (0, 1), episodes=3, max_steps=10)
-    assert grid_status(grid, tmp_path, workers=2) == [
-        "Hopper-v5/r/seed0  not started, episodes 0/3",
-        "Hopper-v5/r/seed1  not started, episodes 0/3",
-        "0 of 2 jobs finished",  # nothing recorded yet gives no speed
-    ]
+    # nothing recorded yet: a rough guess at raw MuJoCo's speed, every episode at full length
+    *jobs, summary = grid_status(grid, tmp_path, workers=2)
+    for seed, line in enumerate(jobs):
+        assert line.startswith(f"Hopper-v5/r/seed{seed}  not started, episodes 0/3, left roughly ")
+    assert summary.startswith("0 of 2 jobs finished; work left roughly ")
+    assert summary.endswith("with every episode at full length (no job has recorded a speed yet)")
     (tmp_path / "Hopper-v5" / "r" / "seed0" / "episodes").mkdir(parents=True)
     summary = {"sim_steps": 1200, "wall_s": 60.0}  # a full-length episode took a minute
     (tmp_path / "Hopper-v5" / "r" / "seed0" / "episodes" / "episode0.json").write_text(
@@ -594,10 +608,10 @@ def test_status_of_a_finished_training_given_a_larger_budget(tmp_path):
     (job / "results.json").write_text(json.dumps({"episodes": episodes}))
     assert grid_status(grid(1_000_000), tmp_path) == [
         "Hopper-v5/p/seed0  finished, training 1M/1M steps, episodes 2/2",
-        "1 of 1 jobs finished",
+        "1 of 1 job finished",
     ]
     # a rerun trains on to 3M (2M steps left: 200 s at the recorded speed) and plays both
     # episodes again with the networks it ends with
     line, summary = grid_status(grid(3_000_000), tmp_path)
     assert line.startswith("Hopper-v5/p/seed0  started, training 1M/3M steps, episodes 0/2")
-    assert line.endswith("left about 3 min") and summary.startswith("0 of 1 jobs finished")
+    assert line.endswith("left about 3 min") and summary.startswith("0 of 1 job finished")

@@ -66,32 +66,32 @@ PRHEA = "[[algos]]\nname = 'p'\nalgo = 'prhea'\n"
         (HEAD + RHEA + "episodes = { 'Walker2d-v5' = 2 }\n", "not one of its tasks"),
         (HEAD + RHEA + "tasks = ['Ant-v5']\n", "are not the grid's tasks"),
         (HEAD + RHEA + "planner = { gama = 0.9 }\n", "unknown setting 'gama'"),
-        (HEAD + RHEA + "planner = { gamma = 'x' }\n", "planner.gamma must be float"),
+        (HEAD + RHEA + "planner = { gamma = 'x' }\n", "planner.gamma must be a number, got 'x'"),
         (HEAD + RHEA + "planner = { gamma = 2.0 }\n", "gamma must be in (0, 1]"),
         (HEAD + RHEA + "planner = { horizon = 5 }\n", "set horizon on the algorithm"),
         # the command line's ranges hold in grids too (NaN, inf and signs included)
-        (HEAD + RHEA + "planner = { reward_scale = nan }\n", "reward-scale must be a finite"),
-        (HEAD + RHEA + "planner = { reward_scale = -1.0 }\n", "reward-scale must be a finite"),
-        (HEAD + RHEA + "planner = { sigma_scale = inf }\n", "sigma-scale must be a finite"),
-        (HEAD + PRHEA + "train = { learning_rate = nan }\n", "learning-rate must be a finite"),
-        (HEAD + PRHEA + "train = { learning_rate = -1.0 }\n", "learning-rate must be a finite"),
-        (HEAD + PRHEA + "train = { rms_eps = 0.0 }\n", "rms-eps must be a finite number > 0"),
-        (HEAD + PRHEA + "train = { rms_decay = 2.0 }\n", "rms-decay must be in (0, 1]"),
-        (HEAD + PRHEA + "train = { rms_decay = nan }\n", "rms-decay must be in (0, 1]"),
-        (HEAD + PRHEA + "train = { max_grad_norm = inf }\n", "max-grad-norm must be a finite"),
-        (HEAD + PRHEA + "train = { reward_scale = nan }\n", "reward-scale must be a finite"),
+        (HEAD + RHEA + "planner = { reward_scale = nan }\n", "reward_scale must be a finite"),
+        (HEAD + RHEA + "planner = { reward_scale = -1.0 }\n", "reward_scale must be a finite"),
+        (HEAD + RHEA + "planner = { sigma_scale = inf }\n", "sigma_scale must be a finite"),
+        (HEAD + PRHEA + "train = { learning_rate = nan }\n", "learning_rate must be a finite"),
+        (HEAD + PRHEA + "train = { learning_rate = -1.0 }\n", "learning_rate must be a finite"),
+        (HEAD + PRHEA + "train = { rms_eps = 0.0 }\n", "rms_eps must be a finite number > 0"),
+        (HEAD + PRHEA + "train = { rms_decay = 2.0 }\n", "rms_decay must be in (0, 1]"),
+        (HEAD + PRHEA + "train = { rms_decay = nan }\n", "rms_decay must be in (0, 1]"),
+        (HEAD + PRHEA + "train = { max_grad_norm = inf }\n", "max_grad_norm must be a finite"),
+        (HEAD + PRHEA + "train = { reward_scale = nan }\n", "reward_scale must be a finite"),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { seed = 3 }\n", "job's own"),
         (HEAD + PRHEA + "train = { env_kwargs = { frame_skip = 2 } }\n", "is the grid's"),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { batch = 3 }\n", "unknown"),
         (
             HEAD
             + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { checkpoint_every_cycles = 0 }\n",
-            "checkpoint-every-cycles must be >= 1",
+            "checkpoint_every_cycles must be >= 1",
         ),
         (
             HEAD
             + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { checkpoint_every_minutes = 0 }\n",
-            "checkpoint-every-minutes must be > 0",
+            "checkpoint_every_minutes must be > 0",
         ),
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'ppo'\nhorizon = 5\n", "a ppo algorithm has none"),
         (
@@ -311,18 +311,18 @@ def test_status_tells_what_a_rerun_of_an_edited_grid_would_do(tmp_path):
     out = tmp_path / "exp"
     run_experiment(load_grid(write(tmp_path, grid + "episodes = 1\n", "a.toml")), out)
     lines = grid_status(load_grid(write(tmp_path, grid + "episodes = 1\n", "a.toml")), out)
-    assert lines[0].endswith("finished, episodes 1/1") and lines[-1] == "1 of 1 jobs finished"
+    assert lines[0].endswith("finished, episodes 1/1") and lines[-1] == "1 of 1 job finished"
     # more episodes: the job has one to play, so it is not finished
     lines = grid_status(load_grid(write(tmp_path, grid + "episodes = 2\n", "b.toml")), out)
     assert "started, episodes 1/2" in lines[0]
-    assert lines[-1].startswith("0 of 1 jobs finished")
+    assert lines[-1].startswith("0 of 1 job finished")
     # another horizon: a run would refuse the job, and the status says so
     edited = grid.replace("horizon = 3", "horizon = 4") + "episodes = 1\n"
     lines = grid_status(load_grid(write(tmp_path, edited, "c.toml")), out)
     assert lines[0].endswith(
         "ran with other settings (horizon 3 -> 4): a run refuses it without --force"
     )
-    assert lines[-1].startswith("0 of 1 jobs finished")
+    assert lines[-1].startswith("0 of 1 job finished")
 
 
 def test_a_second_writer_is_refused_naming_the_holder(tmp_path):
@@ -358,7 +358,7 @@ def test_two_trainings_on_one_run_directory(tmp_path):
     finally:
         first.terminate()
         first.communicate(timeout=120)
-    assert first.returncode == 0
+    assert first.returncode in (0, 130)  # finished, or stopped by the SIGTERM
     rows = (out / "progress.csv").read_text().splitlines()[1:]
     assert [int(r.split(",")[4]) for r in rows] == list(range(1, len(rows) + 1))
 

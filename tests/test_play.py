@@ -64,7 +64,7 @@ def test_human_output_has_a_summary_and_a_progress_bar():
         "play", "Hopper-v5", "--horizon", "10", "--generations", "5", "--max-steps", "30"
     )
     assert result.returncode == 0, result.stderr
-    assert "Hopper-v5 rhea H=10 NG=5 cmaes: return" in result.stdout
+    assert "Hopper-v5 rhea H=10 NG=5 NP=14 cmaes: return" in result.stdout
     assert "sim_steps_s" in result.stderr  # the tqdm bar's sim-steps/s field
 
 

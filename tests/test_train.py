@@ -201,7 +201,8 @@ def test_cli_train_then_play_with_the_learned_prior(tmp_path):
     assert header["counters"]["sim_steps"] >= 20000
 
 
-def test_sigterm_checkpoints_and_exits_0(tmp_path):
+def test_sigterm_checkpoints_and_exits_130(tmp_path):
+    # not 0: `prhea train ... && prhea play ...` must not go on with an unfinished run
     run = tmp_path / "run"
     process = subprocess.Popen(
         [sys.executable, "-m", "prhea.cli", "train", "InvertedPendulum-v5", "--budget",
@@ -214,7 +215,8 @@ def test_sigterm_checkpoints_and_exits_0(tmp_path):
     time.sleep(3)
     process.send_signal(signal.SIGTERM)
     _, stderr = process.communicate(timeout=120)
-    assert process.returncode == 0, stderr
+    assert process.returncode == 130, stderr
+    assert "stopped; resume with --resume" in stderr
     header, _ = checkpoint.load(run)
     assert 0 < header["counters"]["sim_steps"] < 5_000_000
 

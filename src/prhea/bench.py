@@ -46,12 +46,18 @@ class BenchResult:
     gym_loop: float
     simulate_share: float
     optimizer: str = "cmaes"
+    knots: int | None = None
+    interpolation: str | None = None
+    seed: int = 0
 
     def as_dict(self) -> dict:
         return {
             "env": self.env_id,
             "algo": self.algo,
             "optimizer": self.optimizer,
+            "knots": self.knots,
+            "interpolation": self.interpolation,
+            "seed": self.seed,
             "threads": self.threads,
             "horizon": self.horizon,
             "population_size": self.population_size,
@@ -209,6 +215,9 @@ def run_bench(
         gym_loop=rate["gym"],
         simulate_share=simulate_seconds / totals["planner"][1],
         optimizer=config.optimizer,
+        knots=config.knots,
+        interpolation=config.interpolation if config.knots else None,
+        seed=seed,
     )
 
 

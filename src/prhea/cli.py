@@ -276,9 +276,12 @@ def _add_threads(parser) -> None:
 
 def _planner_config(args: argparse.Namespace) -> PlannerConfig:
     try:
-        return PlannerConfig(**_planner_fields(args))
+        config = PlannerConfig(**_planner_fields(args))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if config.knots is None and "interpolation" in getattr(args, "explicit", ()):
+        raise UsageError("--interpolation needs --knots")  # zero too: per-step actions
+    return config
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -300,8 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--algo",
         choices=["rhea", "prhea"],
         default="rhea",
-        help="rhea: CMA-ES alone, H=20 and NG=20 unless set; prhea: with the learned policy "
-        "and value of --checkpoint, H=20 and NG=5 unless set",
+        help="rhea: the optimiser alone (CMA-ES unless --optimizer), H=20 and NG=20 unless "
+        "set; prhea: with the learned policy and value of --checkpoint, H=20 and NG=5 unless "
+        "set",
     )
     play.add_argument(
         "--checkpoint",
@@ -559,6 +563,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed", type=_at_least(0, SEED_MAX), default=0, help="episode and planner seed"
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    bench.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     bench.add_argument(
         "--horizon", type=_at_least(1), default=20, help="planning horizon H in env steps"
     )
@@ -669,6 +674,8 @@ def cmd_play(args: argparse.Namespace) -> int:
         raise UsageError(f"--seed + --episodes - 1 must be at most {SEED_MAX} (int64 seeds)")
     if args.video is not None:
         _check_video_path(args.video)
+    if args.save_trajectories is not None:  # before any episode: an OSError names the path
+        args.save_trajectories.mkdir(parents=True, exist_ok=True)
     if args.algo == "prhea":
         _plan_as_trained(args)
     config = _planner_config(args)
@@ -683,12 +690,16 @@ def cmd_play(args: argparse.Namespace) -> int:
     if args.algo == "prhea":
         _say_env_kwargs(args, agent.env_kwargs, agent.trained_env_kwargs)
     max_steps = args.max_steps or agent.episode_limit
-    episodes = []
-    quiet = args.json or args.no_progress
+    episodes, saved = [], []
+    planner = _planner_settings(config, agent.population_size)
     try:
         for i in range(args.episodes):
             seed = args.seed + i
-            bar = _progress(max_steps, f"episode {i + 1}/{args.episodes} seed {seed}", quiet)
+            bar = _progress(
+                max_steps,
+                f"episode {i + 1}/{args.episodes} seed {seed}",
+                args.json or args.no_progress,
+            )
 
             def on_step(step: int, score: float, sim_steps: int, rate: float, bar=bar) -> None:
                 bar.set_postfix(ret=f"{score:.1f}", sim_steps_s=f"{rate:.0f}", refresh=False)
@@ -704,8 +715,11 @@ def cmd_play(args: argparse.Namespace) -> int:
             episodes.append(episode)
             if args.save_trajectories is not None:
                 path = args.save_trajectories / f"{args.env_id}-{args.algo}-seed{seed}.npz"
-                save_trajectory(path, args.env_id, episode, agent.env_kwargs)
-            if not quiet:
+                if path.exists() and not saved:
+                    _say(f"prhea: replacing the trajectories of an earlier play in {path.parent}")
+                save_trajectory(path, args.env_id, episode, agent.env_kwargs, planner)
+                saved.append(path)
+            if not args.json:
                 print(
                     f"episode {i + 1}: seed {seed}, return {episode.score:.2f}, "
                     f"length {episode.length}, {episode.sim_steps} sim steps in "
@@ -715,32 +729,59 @@ def cmd_play(args: argparse.Namespace) -> int:
     finally:
         agent.close()
     scores = np.array([e.score for e in episodes])
+    per_action = sum(e.sim_steps for e in episodes) / max(sum(e.length for e in episodes), 1)
     result = {
         "env": args.env_id,
         "algo": args.algo,
-        "horizon": config.horizon,
-        "generations": config.generations,
-        "optimizer": config.optimizer,
-        "knots": config.knots,
-        "interpolation": config.interpolation,
-        "population_size": agent.population_size,
+        **planner,
         "threads": agent.model.threads,
+        "max_steps": max_steps,
         "episodes": [e.summary() for e in episodes],
         "mean": float(scores.mean()),
         "std": float(scores.std()),
+        "sim_steps_per_action": per_action,
     }
     if agent.env_kwargs:
         result["env_kwargs"] = agent.env_kwargs
     if args.json:
         print(json.dumps(result))
     else:
-        knots = f" over {config.knots} {config.interpolation} knots" if config.knots else ""
+        if saved:
+            _say(f"prhea: {len(saved)} trajectories written to {args.save_trajectories}")
+        knots = (
+            f" over {config.knots} {config.interpolation} knot{'s' * (config.knots != 1)}"
+            if config.knots
+            else ""
+        )
         print(
             f"{args.env_id} {args.algo} H={config.horizon} NG={config.generations} "
-            f"{config.optimizer}{knots}: return {result['mean']:.2f} +- {result['std']:.2f} "
-            f"over {len(episodes)} episode{'s' if len(episodes) != 1 else ''}"
+            f"NP={agent.population_size} {config.optimizer}{knots}: return "
+            f"{result['mean']:.2f} +- {result['std']:.2f} over {len(episodes)} "
+            f"episode{'s' if len(episodes) != 1 else ''}, {per_action:.0f} sim steps per "
+            "executed action"
         )
     return 0
+
+
+def _planner_settings(config: PlannerConfig, population_size: int) -> dict[str, Any]:
+    """What a played or timed planner was, for its JSON and its trajectories: H, NG, NP,
+    the optimiser with every setting it ran with (its defaults included), the controls."""
+    from prhea.optim import OPTIMIZERS
+
+    settings = dataclasses.asdict(
+        OPTIMIZERS[config.optimizer].Config(**config.optimizer_settings())
+    )
+    return {
+        "horizon": config.horizon,
+        "generations": config.generations,
+        "population_size": population_size,
+        "optimizer": config.optimizer,
+        "optimizer_settings": settings,
+        "knots": config.knots,
+        "interpolation": config.interpolation if config.knots else None,
+        "gamma": config.gamma,
+        "reward_scale": config.reward_scale,
+    }
 
 
 def _check_video_path(path: Path) -> None:
@@ -826,8 +867,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"steps/s, learning {counters.learn_s / max(counters.wall_s, 1e-9):.1%} of the time)",
         file=sys.stderr,
     )
+    start = trainer.config.replay_start
+    if done and len(trainer.buffer) < start:  # the networks are still the initial ones
+        _say(
+            f"prhea: note: learning never started: it waits for {start} samples (one per "
+            f"executed step) and the run executed {len(trainer.buffer)}; raise --budget or "
+            "lower --replay-start"
+        )
     print(trainer.run_dir)
-    return 0
+    return 0 if done else 130  # stopped by a signal, as every other command's Ctrl-C
 
 
 def _say_ppo_defaults(jobs: list) -> None:
@@ -850,6 +898,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         jobs_of,
         load_grid,
         run_experiment,
+        saved_name,
         select_jobs,
     )
 
@@ -860,6 +909,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         make_env(task, **grid.env_kwargs.get(task, {})).close()
     out = args.out or Path("experiments") / grid.name
     check_out(out)
+    if saved_name(out) not in (None, grid.name):  # the jobs still say whether they match
+        _say(
+            f"prhea: note: {out} holds the experiment {saved_name(out)!r}; this grid, "
+            f"{grid.name!r}, runs there and takes its name"
+        )
     jobs = select_jobs(jobs_of(grid), tuple(args.only))
     check_planners(jobs, grid.env_kwargs)
     _say_ppo_defaults(jobs)
@@ -884,7 +938,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         grid, out, args.workers, progress, args.ray, args.force, tuple(args.only)
     )
     bar.close()
-    print(f"{len(results)} jobs finished in {out}; next: prhea report {out}", file=sys.stderr)
+    jobs = f"{len(results)} job{'s' * (len(results) != 1)}"
+    print(f"{jobs} finished in {out}; next: prhea report {out}", file=sys.stderr)
     print(out)
     return 0
 
@@ -930,7 +985,7 @@ def _check_fits(env_id: str, config: PlannerConfig, env_kwargs: dict | None = No
 
 
 # What `bench --training` may be given besides the run; the run decides the planner
-TRAINING_BENCH_OPTIONS = ("env_id", "training", "cycles", "seed", "json", "threads")
+TRAINING_BENCH_OPTIONS = ("env_id", "training", "cycles", "seed", "json", "threads", "no_progress")
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -955,7 +1010,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     options = {k: v for k, v in _planner_fields(args).items() if k not in skip}
     # makes the env: an unknown id or keyword fails here too, before the bar is drawn
     _check_fits(args.env_id, _planner_config(args), args.env_kwargs)
-    bar = _progress(args.states, f"bench {args.env_id}", args.json)
+    bar = _progress(args.states, f"bench {args.env_id}", args.json or args.no_progress)
     result = run_bench(
         args.env_id,
         threads=args.threads,
@@ -974,7 +1029,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return _print_bench(
         summary,
         args.json,
-        f"{result.env_id} {result.algo} ({result.optimizer}): H={result.horizon} "
+        f"{result.env_id} {result.algo} ({result.optimizer}"
+        f"{f' over {result.knots} {result.interpolation} knots' if result.knots else ''}): "
+        f"H={result.horizon} "
         f"NP={result.population_size} "
         f"threads={result.threads}, {result.states} states x {result.generations} generations\n"
         f"  planner        {result.planner:10.0f} sim steps/s\n"
@@ -1002,7 +1059,12 @@ def _bench_training(args: argparse.Namespace) -> int:
         raise UsageError(f"{flags}: with --training the run's own settings are timed")
     check_training_run(args.training, args.env_id)
     # one more cycle than timed: the first warms up
-    bar = _progress(args.cycles + 1, f"bench {args.env_id} training", args.json, unit="cycle")
+    bar = _progress(
+        args.cycles + 1,
+        f"bench {args.env_id} training",
+        args.json or args.no_progress,
+        unit="cycle",
+    )
     result = run_training_bench(
         args.env_id, args.training, args.cycles, args.threads, args.seed, lambda: bar.update(1)
     )
@@ -1187,6 +1249,16 @@ def _watching_interrupts() -> Iterator[list[int]]:
 
 
 def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror and str(exc).startswith("[Errno"):
+        # the system's own words, without Python's "[Errno 17]": "afile: File exists"
+        paths = [str(p) for p in (exc.filename, exc.filename2) if p is not None]
+        where = " -> ".join(paths)
+        hint = (
+            " (a directory was expected)"
+            if isinstance(exc, FileExistsError | NotADirectoryError)
+            else ""
+        )
+        return f"{where}: {exc.strerror}{hint}" if where else exc.strerror
     return " ".join(str(exc).split())
 
 
@@ -1212,6 +1284,10 @@ def _what_was_kept(args: argparse.Namespace) -> str:
         )
         video = f", and {args.video} if its episode finished" if args.video else ""
         return f"{kept}{video}; play has no resume: a rerun plays every episode again"
+    if args.command == "bench":
+        return "a bench saves nothing: a rerun times every state again"
+    if args.command == "report":
+        return "a rerun writes the report again, keeping the videos already rendered"
     return "what finished is saved, and a rerun resumes"
 
 

@@ -236,6 +236,10 @@ def grid_status(
     rows = time_left.jobs_files()  # read once, so that all the lines agree
     _, left = time_left.work(rows)
     speed = time_left.recorded_speed(rows)
+    # before any job records its speed: raw MuJoCo's on one core, a rough guess (planning
+    # and learning fall short of that speed; episodes that end early take less)
+    recorded, speed = speed is not None, speed or 1.0
+    about = "about" if recorded else "roughly"
     changed = changed_jobs(jobs, out)
     width = max(len(job.key) for job in jobs)
     lines, finished = [], 0
@@ -253,17 +257,22 @@ def grid_status(
             trained = min(files.trained, cost.training)
             parts.append(f"training {trained / 1e6:.3g}M/{cost.training / 1e6:.3g}M steps")
         parts.append(f"episodes {len(files.played)}/{cost.episodes}")
-        if not files.finished and speed:
-            parts.append(f"left about {duration_text(left[job.key] / speed)}")
+        if not files.finished:
+            parts.append(f"left {about} {duration_text(left[job.key] / speed)}")
         lines.append(f"{job.key:<{width}}  " + ", ".join(parts))
-    summary = f"{finished} of {len(jobs)} jobs finished"
-    if speed and finished < len(jobs):
+    summary = f"{finished} of {len(jobs)} job{'s' * (len(jobs) != 1)} finished"
+    if finished < len(jobs):
         alone = sum(left.values()) / speed
-        together = time_left_at(left, speed * workers, workers)
-        summary += (
-            f"; work left about {duration_text(alone)} on one worker at the speed recorded "
-            f"so far, about {duration_text(together)} with {workers} such workers"
+        pace = (
+            "at the speed recorded so far"
+            if recorded
+            else "at raw MuJoCo's speed with every episode at full length (no job has "
+            "recorded a speed yet)"
         )
+        summary += f"; work left {about} {duration_text(alone)} on one worker {pace}"
+        if workers > 1:
+            together = time_left_at(left, speed * workers, workers)
+            summary += f", {about} {duration_text(together)} with {workers} such workers"
     return [*lines, summary]
 
 
@@ -405,6 +414,14 @@ def check_out(out: Path) -> None:
         raise ExperimentError(
             f"--out {out} {where} {kind}; give the experiment a directory of its own"
         )
+
+
+def saved_name(out: Path) -> str | None:
+    """The name of the grid that last ran in experiment directory `out`; None if none did."""
+    try:
+        return json.loads((out / "grid.json").read_text())["name"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def check_planners(jobs: list[Job], env_kwargs: dict[str, dict[str, Any]]) -> None:

@@ -437,17 +437,38 @@ def _check_settings(r: _Reader, algo: Algo, task: str) -> None:
         ("train", TrainConfig, lambda: TrainConfig(env_id=task, **algo.train_settings())),
     ):
         fields = {f.name: f for f in dataclasses.fields(cls)}
+        algo_owned = {"horizon", "generations"} if key == "planner" else set()
+        settable = sorted(set(fields) - _JOB_OWNED - {"env_kwargs"} - algo_owned)
         for name, value in getattr(algo, key).items():
             if name not in fields:
-                raise r.error(
-                    f"{key}: unknown setting {name!r} (known: {', '.join(sorted(fields))})"
-                )
+                raise r.error(f"{key}: unknown setting {name!r} (known: {', '.join(settable)})")
             if not _fits(fields[name].type, value):
-                raise r.error(f"{key}.{name} must be {fields[name].type}, got {value!r}")
+                raise r.error(
+                    f"{key}.{name} must be {_kind_words(fields[name].type)}, got {value!r}"
+                )
         try:
             build()
         except (TypeError, ValueError) as exc:
-            raise r.error(f"{key}: {exc}") from None
+            # the configs speak in command-line options; a grid names its keys
+            text = re.sub(r"--([a-z][a-z-]*)", lambda m: m.group(1).replace("-", "_"), str(exc))
+            for name in (n for n in fields if "_" in n):
+                text = re.sub(rf"\b{name.replace('_', '-')}\b", name, text)
+            raise r.error(f"{key}: {text}") from None
+
+
+def _kind_words(annotation: Any) -> str:
+    """A config field's annotation as a grid's author reads it: "a whole number", ..."""
+    text = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", "")
+    words = {"int": "a whole number", "float": "a number", "str": "text", "bool": "true or false"}
+    kinds = []
+    for part in (p.strip() for p in text.split("|")):
+        if part.startswith("Literal"):
+            kinds.append("one of " + part[len("Literal[") : -1].replace("'", ""))
+        elif part.startswith(("tuple", "list")):
+            kinds.append("a list")
+        elif part in words and not (part == "int" and "float" in text):
+            kinds.append(words[part])
+    return " or ".join(dict.fromkeys(kinds)) or text
 
 
 def _fits(annotation: Any, value: Any) -> bool:

@@ -80,7 +80,8 @@ def population_size(config: PlannerConfig, action_dim: int) -> int:
     if elites is not None and elites >= size:
         raise PlannerSettingsError(
             f"elites ({elites}) must be below the population size ({size} here): with as "
-            f"many elites as samples, {config.optimizer} selects nothing"
+            f"many elites as samples, {config.optimizer} selects nothing; raise the population "
+            "size or lower the elites"
         )
     return size
 
@@ -328,6 +329,6 @@ def check_memory(
             f"H={config.horizon}, NP={population_size} with {config.optimizer} needs about "
             f"{sum(gb.values()):.1f} GiB ({config.optimizer} state for D={dim}: "
             f"{gb['optimizer']:.1f} GiB, rollout buffers: {gb['rollouts']:.1f} GiB), more "
-            f"than the {free / 2**30:.1f} GiB free; lower --horizon, --population-size or "
-            "use --knots"
+            f"than the {free / 2**30:.1f} GiB free; lower the horizon or the population "
+            "size, or plan over knots"
         )

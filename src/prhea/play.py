@@ -189,12 +189,19 @@ def play_episode(
 
 
 def save_trajectory(
-    path: Path, env_id: str, episode: Episode, env_kwargs: dict | None = None
+    path: Path,
+    env_id: str,
+    episode: Episode,
+    env_kwargs: dict | None = None,
+    planner: dict | None = None,
 ) -> None:
-    """One `.npz` per episode: env_id, seed, actions (T, act_dim), rewards (T), and the
-    env's keyword arguments as JSON (`env_kwargs`, where there are any)."""
+    """One `.npz` per episode: env_id, seed, actions (T, act_dim), rewards (T), and as JSON
+    the env's keyword arguments (`env_kwargs`, where there are any) and the settings of the
+    planner that played it (`planner`, where given)."""
     buffer = io.BytesIO()
     extra = {"env_kwargs": np.array(json.dumps(env_kwargs))} if env_kwargs else {}
+    if planner:
+        extra["planner"] = np.array(json.dumps(planner))
     np.savez(
         buffer,
         env_id=np.array(env_id),

@@ -84,7 +84,8 @@ def load_results(experiment: Path) -> list[dict]:
         results.sort(key=lambda r: place[_key(r)])
     if not results:
         if not Path(experiment).is_dir():
-            raise ReportError(f"{experiment} does not exist; give an experiment directory")
+            what = "is a file" if Path(experiment).exists() else "does not exist"
+            raise ReportError(f"{experiment} {what}; give an experiment directory")
         unfinished = unfinished_jobs(experiment)
         if unfinished:  # a grid that has run, none of whose jobs has finished yet
             played = sum(len(job["episodes_done"]) for job in unfinished)
@@ -307,7 +308,7 @@ def budget_tables(
         "",
         "Per task, every algorithm, best mean return first. Simulator steps per executed "
         "action: the steps the planner simulated over all episodes, divided by the actions "
-        "the env executed (0 for a policy that does not plan).",
+        "the env executed (0 for a policy that does not plan; budget.png draws it at 1).",
     ]
     for task in tasks:
         rows = []
@@ -332,7 +333,7 @@ def budget_tables(
                     float(returns.mean()),
                     f"| {algo} | {setting} | {returns.mean():.1f} +- {returns.std():.1f} "
                     f"({_count(len(runs), 'seed')}, {_count(returns.size, 'episode')}{more}) "
-                    f"| {steps_per_action(runs):,.0f} | {length:.0f} | {wall:,.0f} |",
+                    f"| {steps_per_action(runs):,.0f} | {length:.0f} | {_wall(wall)} |",
                 )
             )
         rows.sort(key=lambda row: -row[0])
@@ -346,6 +347,54 @@ def budget_tables(
             *[line for _, line in rows],
         ]
     return "\n".join(sections) + "\n"
+
+
+def _wall(seconds: float) -> str:
+    """Wall seconds of an episode, to three figures below 100 s (1.5 and 1.4 s would both
+    read 1 as whole seconds)."""
+    return f"{seconds:,.0f}" if seconds >= 100 else f"{seconds:.3g}"
+
+
+SUMMARY_COLUMNS = (
+    "task", "algo", "kind", "horizon", "generations", "settings", "seeds", "episodes",
+    "return_mean", "return_std", "sim_steps_per_action", "episode_length", "wall_s_per_episode",
+)  # fmt: skip
+
+
+def summary_csv(results: list[dict]) -> str:
+    """The finished jobs as CSV for a reader's own analysis: per task and algorithm, the
+    settings, the seeds and episodes, the return (mean, std over all episodes), the
+    simulator steps per executed action, the mean episode length and wall seconds."""
+    import io
+
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, SUMMARY_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for task in dict.fromkeys(r["task"] for r in results):
+        for algo in dict.fromkeys(r["algo"] for r in results if r["task"] == task):
+            runs = _runs(results, task, algo)
+            returns = _returns(runs)
+            episodes = [e for r in runs for e in r["episodes"]]
+            wall = np.mean([e.get("wall_s", 0.0) for e in episodes])
+            first = runs[0]
+            writer.writerow(
+                {
+                    "task": task,
+                    "algo": algo,
+                    "kind": first["kind"],
+                    "horizon": first.get("horizon", ""),
+                    "generations": first.get("generations", ""),
+                    "settings": _settings(algo, first).removeprefix(f"{algo}: "),
+                    "seeds": " ".join(str(r["seed"]) for r in runs),
+                    "episodes": returns.size,
+                    "return_mean": f"{returns.mean():.6g}",
+                    "return_std": f"{returns.std():.6g}",
+                    "sim_steps_per_action": f"{steps_per_action(runs):.6g}",
+                    "episode_length": f"{np.mean([e['length'] for e in episodes]):.6g}",
+                    "wall_s_per_episode": f"{wall:.6g}",
+                }
+            )
+    return buffer.getvalue()
 
 
 def budget_figure(results: list[dict], out: Path) -> None:
@@ -380,8 +429,8 @@ def budget_figure(results: list[dict], out: Path) -> None:
         ax.xaxis.set_major_formatter(matplotlib.ticker.StrMethodFormatter("{x:,.0f}"))
         if len(set(xs)) == 1:  # one budget: one tick, not several labelled alike
             ax.set_xticks(xs)
-        ax.set_title(f"{task}: return against planning budget")
-        ax.set_xlabel("simulator steps per executed action (1: a policy, no planning)")
+        ax.set_title(task)
+        ax.set_xlabel("simulator steps per executed action (a policy that does not plan: 1)")
         ax.set_ylabel("episode return (env reward)")
         ax.grid(alpha=0.3, which="both")
     handles: dict[str, Any] = {}
@@ -496,8 +545,9 @@ def _panels(plt: Any, n: int, size: tuple[float, float]) -> tuple[Any, list[Any]
 
 
 def curves(experiment: Path, results: list[dict], out: Path) -> bool:
-    """Figure 2: training score against simulator steps of the finished p-RHEA jobs, mean
-    and std over seeds, one panel per task (a line per algorithm)."""
+    """Figure 2: training score against simulator steps of the finished p-RHEA jobs, one
+    panel per task: each seed's episodes, and per algorithm the mean and std over seeds
+    where every seed has episodes."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -518,14 +568,23 @@ def curves(experiment: Path, results: list[dict], out: Path) -> bool:
     fig, axes = _panels(plt, len(runs), (5.5, 4))
     for ax, (task, by_algo) in zip(axes, runs.items(), strict=True):
         for i, (algo, series) in enumerate(by_algo.items()):
-            end = min(x[-1] for x, _ in series)  # the mean covers what all seeds reached
-            grid = np.linspace(0, end, 100)
+            for j, (x, y) in enumerate(series):  # every seed's episodes, all of them
+                label = f"{algo}, {'each seed' if len(series) > 1 else '1 seed'}"
+                ax.plot(
+                    x / 1e6, y, color=f"C{i}", lw=0.8, alpha=0.4 if len(series) > 1 else 1,
+                    marker="." if len(x) < 30 else None, label=label if j == 0 else None,
+                )  # fmt: skip
+            # the mean covers the steps where every seed has episodes, and no more
+            start, end = max(x[0] for x, _ in series), min(x[-1] for x, _ in series)
+            if len(series) < 2 or end <= start:
+                continue
+            grid = np.linspace(start, end, 100)
             curves_ = np.array([np.interp(grid, x, y) for x, y in series])
             mean, std = curves_.mean(0), curves_.std(0)
             seeds = _count(len(series), "seed")
-            ax.plot(grid / 1e6, mean, color=f"C{i}", label=f"{algo}, mean of {seeds}")
+            ax.plot(grid / 1e6, mean, color=f"C{i}", lw=2, label=f"{algo}, mean of {seeds}")
             ax.fill_between(
-                grid / 1e6, mean - std, mean + std, color=f"C{i}", alpha=0.25, label="+- 1 std"
+                grid / 1e6, mean - std, mean + std, color=f"C{i}", alpha=0.2, label="+- 1 std"
             )
         ax.set_title(f"{task}: p-RHEA training")
         ax.set_xlabel("simulator steps (millions)")
@@ -551,7 +610,8 @@ def scores(results: list[dict], out: Path) -> None:
 
     tasks = list(dict.fromkeys(r["task"] for r in results))
     algos = list(dict.fromkeys(r["algo"] for r in results))
-    fig, axes = _panels(plt, len(tasks), (4.5, 3.6))
+    fig, axes = _panels(plt, len(tasks), (max(4.5, 0.75 * len(algos) + 1.5), 3.6))
+    drawn_paper = False
     for ax, task in zip(axes, tasks, strict=True):
         for i, algo in enumerate(algos):
             runs = _runs(results, task, algo)
@@ -563,7 +623,14 @@ def scores(results: list[dict], out: Path) -> None:
             if column and task in PAPER[column]:
                 mean, std = _paper_score(PAPER[column][task])
                 ax.errorbar(i + 0.3, mean, yerr=std, fmt="kD", ms=5, capsize=3)
-        ax.set_xticks(range(len(algos)), algos)
+                drawn_paper = True
+        slanted = len(algos) > 3 or max(map(len, algos)) > 10  # long names would overlap
+        ax.set_xticks(
+            range(len(algos)),
+            algos,
+            rotation=30 if slanted else 0,
+            ha="right" if slanted else "center",
+        )
         ax.set_xlim(-0.6, len(algos) - 0.4)
         ax.set_title(f"{task}: evaluation return")
         ax.set_ylabel("episode return (env reward)")
@@ -573,7 +640,7 @@ def scores(results: list[dict], out: Path) -> None:
         matplotlib.lines.Line2D(
             [], [], color="k", marker="D", ls="none", label="paper (-v2), same settings"
         ),
-    ]
+    ][: 2 if drawn_paper else 1]  # no paper marker where no setting is the paper's
     fig.legend(handles=handles, loc="outside lower center", ncols=2)
     save_png(fig, out)
 
@@ -726,6 +793,8 @@ def write_report(
     text += "\n" + job_time_table(experiment, results, order)
     text += "\n" + cost
     atomic_write_bytes(written[0], text.encode())
+    atomic_write_bytes(out / "summary.csv", summary_csv(results).encode())
+    written.append(out / "summary.csv")
     scores(results, out / "scores.png")
     written.append(out / "scores.png")
     budget_figure(results, out / "budget.png")
