@@ -554,7 +554,7 @@ def test_status_says_where_each_job_stands(tmp_path):
     for seed, line in enumerate(jobs):
         assert line.startswith(f"Hopper-v5/r/seed{seed}  not started, episodes 0/3, left roughly ")
     assert summary.startswith("0 of 2 jobs finished; work left roughly ")
-    assert summary.endswith("with every episode at full length (no job has recorded a speed yet)")
+    assert summary.endswith("with every episode at full length: no job has recorded a speed yet)")
     (tmp_path / "Hopper-v5" / "r" / "seed0" / "episodes").mkdir(parents=True)
     summary = {"sim_steps": 1200, "wall_s": 60.0}  # a full-length episode took a minute
     (tmp_path / "Hopper-v5" / "r" / "seed0" / "episodes" / "episode0.json").write_text(
@@ -580,8 +580,8 @@ def test_status_of_a_training_job(tmp_path):
     config = {"env_id": "Hopper-v5", "seed": 0, "budget": 0}
     (run / "config.json").write_text(json.dumps({"config": config}))
     # begun, no training episode finished yet; the run saved the paper's budget (0), 10M
-    assert grid_status(grid, tmp_path)[0] == (
-        "Hopper-v5/p/seed0  started, training 0M/10M steps, episodes 0/3"
+    assert grid_status(grid, tmp_path)[0].startswith(
+        "Hopper-v5/p/seed0  started, training 0M/10M steps, episodes 0/3, left roughly "
     )
     (run / "progress.csv").write_text("sim_steps,executed_steps,wall_s\n2500000,900,100.0\n")
     line = grid_status(grid, tmp_path)[0]

@@ -263,16 +263,16 @@ def grid_status(
     summary = f"{finished} of {len(jobs)} job{'s' * (len(jobs) != 1)} finished"
     if finished < len(jobs):
         alone = sum(left.values()) / speed
-        pace = (
-            "at the speed recorded so far"
-            if recorded
-            else "at raw MuJoCo's speed with every episode at full length (no job has "
-            "recorded a speed yet)"
-        )
-        summary += f"; work left {about} {duration_text(alone)} on one worker {pace}"
+        pace = " at the speed recorded so far" if recorded else ""
+        summary += f"; work left {about} {duration_text(alone)} on one worker{pace}"
         if workers > 1:
             together = time_left_at(left, speed * workers, workers)
             summary += f", {about} {duration_text(together)} with {workers} such workers"
+        if not recorded:
+            summary += (
+                " (at raw MuJoCo's speed with every episode at full length: no job has "
+                "recorded a speed yet)"
+            )
     return [*lines, summary]
 
 
