@@ -11,9 +11,11 @@ import importlib
 import json
 import math
 import os
+import re
 import signal
 import sys
 import tempfile
+import textwrap
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -50,11 +52,34 @@ class UsageError(ValueError):
 
 
 class _DefaultsFormatter(argparse.HelpFormatter):
-    """Appends "(default: X)" to an option's help, unless X is None/False or already said."""
+    """Appends "(default: X)" to an option's help, unless X is None/False or already said.
+    A description or epilog keeps its paragraphs (blank lines) and its "- " items."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        blocks = []
+        for paragraph in text.split("\n\n"):
+            items = re.split(r"\n(?=- )", paragraph.strip())
+            blocks.append(
+                "\n".join(
+                    textwrap.fill(
+                        " ".join(item.split()),
+                        width,
+                        initial_indent=indent,
+                        subsequent_indent=indent + ("  " if item.startswith("- ") else ""),
+                    )
+                    for item in items
+                )
+            )
+        return "\n\n".join(blocks)
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        unset = action.default is None or action.default is False
+        default = action.default
+        unset = (
+            default is None
+            or default is False
+            or (isinstance(default, tuple | list) and not default)
+        )
         if unset or action.default is argparse.SUPPRESS or "(default" in text:
             return text
         if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
@@ -284,6 +309,14 @@ def _planner_config(args: argparse.Namespace) -> PlannerConfig:
     return config
 
 
+def _grid_keys_text() -> str:
+    """The keys a grid file takes, from `prhea.grid`'s documentation (one text for both)."""
+    from prhea import grid
+
+    doc = grid.__doc__ or ""
+    return doc[doc.index("A grid file") :].replace("`", "").strip()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="prhea",
@@ -463,6 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
             "it and plays again; a job may change its episode_seed until it has played an episode. "
             "One prhea experiment at a time may write an experiment directory."
         ),
+        epilog=_grid_keys_text(),
     )
     experiment.add_argument("grid", type=Path, help="grid file (TOML), e.g. examples/small.toml")
     experiment.add_argument(

@@ -10,9 +10,11 @@ and optionally:
   listed nor covered by "*" takes the grid's value);
 - `budget`: the training budget, one value or a table per task (p-RHEA: simulator steps,
   default the paper's; PPO: env steps, default 1M, the paper's PPO2 column);
-- `planner`: a table of `PlannerConfig` fields (optimiser and its settings) for play, and
-  for p-RHEA's training too;
-- `train`: a table of p-RHEA's training settings (`TrainConfig` fields). p-RHEA trains
+- `planner`: a table of planner settings (the options of `prhea play`, with underscores:
+  `optimizer`, `knots`, `interpolation`, `elites`, `temperature`, `population_size`, ...)
+  for play, and for p-RHEA's training too;
+- `train`: a table of p-RHEA's training settings (the options of `prhea train`, with
+  underscores: `learning_rate`, `buffer_size`, `value_target_tau`, ...). p-RHEA trains
   with the paper's H = 20, NG = 5 unless `train` sets them, whatever H and NG it plays with;
 - `priority`: jobs of a higher priority start first (default 0; then the most work first),
   one value or a table per task, e.g. `priority = { "Hopper-v5" = 1 }` to have a cheap
@@ -29,7 +31,8 @@ relative to the directory prhea runs in; the jobs record the file's SHA-256, and
 whose file was edited since it ran counts as changed).
 
 Every key is checked: unknown keys, wrong types, unsafe names (they become directories),
-and values out of range are `ExperimentError`s naming the file and the key.
+and values out of range are refused in one line naming the file and the key
+(`ExperimentError`).
 """
 
 from __future__ import annotations
