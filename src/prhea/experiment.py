@@ -308,7 +308,7 @@ def _run_job_locked(job: Job, out: Path, threads: int) -> dict[str, Any]:
                 episode = agent.play_resumable(partial, seed, limit)
             else:
                 episode = agent.play(seed, limit)
-            episodes.append(episode.summary())
+            episodes.append({**episode.summary(), "threads": threads})  # its wall time's
             save_trajectory(out / "episodes" / f"episode{i}.npz", job.task, episode, job.env_kwargs)
             atomic_write_bytes(summary, json.dumps(episodes[-1]).encode())
     finally:
