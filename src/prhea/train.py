@@ -212,7 +212,7 @@ def check_buffer_memory(buffer_size: int, obs_dim: int, action_dim: int) -> None
     if needed > available_memory():
         raise MemoryBoundError(
             f"a replay buffer of {buffer_size} samples needs {needed / 2**30:.1f} GiB, more "
-            f"than the {available_memory() / 2**30:.1f} GiB free; lower --buffer-size"
+            f"than the {available_memory() / 2**30:.1f} GiB free; lower the buffer size"
         )
 
 
