@@ -53,6 +53,26 @@ def test_options_equal_to_the_saved_run_and_the_budget_may_be_given(run_dir):
     assert json.loads((run_dir / "config.json").read_text())["config"]["budget"] == steps + 2000
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "shown"),
+    [("generations", 7, "generations 5 -> 7"), ("env_kwargs", "abc", 'env_kwargs {} -> "abc"')],
+)
+def test_a_config_json_edited_by_hand_is_refused_on_resume(run_dir, tmp_path, key, value, shown):
+    # the checkpoint records the run's settings: an edited config.json would have the run go
+    # on with settings it never trained with (env_kwargs "abc" was a traceback)
+    import shutil
+
+    edited = tmp_path / "run"
+    shutil.copytree(run_dir, edited)
+    payload = json.loads((edited / "config.json").read_text())
+    payload["config"][key] = value
+    (edited / "config.json").write_text(json.dumps(payload))
+    result = run_cli("train", "--resume", str(edited), "--no-progress")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert f"config.json does not match the run its checkpoint recorded ({shown})" in line
+
+
 def test_a_budget_below_the_steps_done_is_refused(run_dir):
     result = run_cli("train", "--resume", str(run_dir), "--budget", "10", "--no-progress")
     assert result.returncode == 2

@@ -1149,8 +1149,10 @@ def _check_resume_options(args: argparse.Namespace) -> None:
         raise UsageError("--resume continues its own run directory; drop --out")
     try:
         saved = json.loads((args.resume / "config.json").read_text())["config"]
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, TypeError):
         return  # Trainer.resume says what is wrong with the directory
+    if not isinstance(saved, dict):
+        return  # the same
     flat = {}
     for key, value in saved.items():  # nested sections (planner, learner) count as fields
         flat.update(value if key in ("planner", "learner") else {key: value})

@@ -205,6 +205,26 @@ def _stop_on_signals() -> Iterator[Callable[[], bool]]:
         yield lambda: flag["stop"]
 
 
+def _check_config_matches(run_dir: Path, saved: dict, recorded: dict | None) -> None:
+    """Refuse a config.json whose settings differ from those the checkpoint recorded (an
+    edit by hand): the run would go on with settings it did not train with. The budget may
+    differ (`--resume --budget` writes it before the next checkpoint); a setting that one
+    of them lacks (written by another prhea version) is not compared."""
+    if not isinstance(recorded, dict):
+        return  # a checkpoint older than the record
+    changed = [
+        f"{key} {json.dumps(recorded[key])} -> {json.dumps(saved[key])}"
+        for key in sorted(set(saved) & set(recorded) - {"budget"})
+        if json.dumps(saved[key], sort_keys=True) != json.dumps(recorded[key], sort_keys=True)
+    ]
+    if changed:
+        raise checkpoint.CheckpointError(
+            f"{run_dir}/config.json does not match the run its checkpoint recorded "
+            f"({', '.join(changed)}): it was edited; put the recorded settings back, or start "
+            "a new run for new ones"
+        )
+
+
 def check_buffer_memory(buffer_size: int, obs_dim: int, action_dim: int) -> None:
     """Refuse a replay buffer (float32 observations, actions and value targets) that would
     not fit in the free memory."""
@@ -347,8 +367,15 @@ class Trainer:
             raise checkpoint.CheckpointError(
                 f"{run_dir} has no readable config.json ({exc})"
             ) from None
-        if isinstance(saved, dict):  # (anything else is refused as an invalid config below)
-            _check_env_files(run_dir, payload.get("env_files"), saved.get("env_kwargs") or {})
+        if not isinstance(saved, dict):
+            raise checkpoint.CheckpointError(
+                f"{run_dir}/config.json is invalid (its config is not a table of settings)"
+            )
+        header, arrays = checkpoint.load(run_dir)
+        if header.get("kind") != "training":
+            raise checkpoint.CheckpointError(f"{run_dir} holds a weights-only checkpoint")
+        _check_config_matches(run_dir, saved, header.get("config"))
+        _check_env_files(run_dir, payload.get("env_files"), saved.get("env_kwargs") or {})
         try:
             ran_with = TrainConfig(**saved).total_budget
             if budget is not None:
@@ -356,9 +383,6 @@ class Trainer:
             config = TrainConfig(**saved)
         except (TypeError, ValueError) as exc:
             raise checkpoint.CheckpointError(f"{run_dir}/config.json is invalid ({exc})") from None
-        header, arrays = checkpoint.load(run_dir)
-        if header.get("kind") != "training":
-            raise checkpoint.CheckpointError(f"{run_dir} holds a weights-only checkpoint")
         if header.get("versions", {}).get("mujoco") != checkpoint.versions()["mujoco"]:
             warnings.warn(
                 f"{run_dir} was written with MuJoCo {header.get('versions', {}).get('mujoco')}; "
