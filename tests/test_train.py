@@ -160,9 +160,10 @@ def test_bad_checkpoints_are_rejected(tmp_path):
         "corrupt.npz": good[:1000] + bytes(b ^ 0xFF for b in good[1000:1400]) + good[1400:],
         "garbage.npz": b"not a checkpoint at all",
     }
+    said = {"garbage.npz": "is not an .npz archive: not a prhea checkpoint"}  # not "pickled"
     for name, payload in cases.items():
         (tmp_path / name).write_bytes(payload)
-        with pytest.raises(checkpoint.CheckpointError):
+        with pytest.raises(checkpoint.CheckpointError, match=said.get(name, "")):
             checkpoint.load_params(tmp_path / name, "InvertedPendulum-v5", 4, 1)
     with pytest.raises(checkpoint.CheckpointError, match="not 'Hopper-v5'"):
         checkpoint.load_params(tmp_path / "run", "Hopper-v5", 11, 3)
@@ -229,6 +230,8 @@ def test_sigterm_checkpoints_and_exits_130(tmp_path):
         (["train", "Hopper-v5", "--budget", "0"], "--budget"),
         (["train", "Hopper-v5", "--value-target-tau", "0"], "--value-target-tau"),
         (["train", "Hopper-v5", "--value-target-tau", "1.5"], "--value-target-tau"),
+        # each of the 50 updates a cycle would cost more than the whole buffer
+        (["train", "Hopper-v5", "--batch-size", "30000"], "must be at most the buffer size"),
         (["train", "--resume", "/nonexistent/run"], "config.json"),
         (["train", "Hopper-v5", "--out", "/proc/no/such/run", "--budget", "100"], "/proc/no"),
         (["play", "Hopper-v5", "--algo", "prhea"], "--checkpoint"),
@@ -274,7 +277,9 @@ def test_resume_rejects_a_bad_config_and_a_closed_model_refuses_to_run(tmp_path)
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     config["config"]["horizon"] = 0
     (tmp_path / "run" / "config.json").write_text(json.dumps(config))
-    with pytest.raises(checkpoint.CheckpointError, match="invalid"):
+    with pytest.raises(
+        checkpoint.CheckpointError, match=r"checkpoint recorded \(horizon 20 -> 0\)"
+    ):
         Trainer.resume(tmp_path / "run")
 
 

@@ -105,6 +105,14 @@ def load(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
             hint = f"; its training run is {path.parent / 'train'}"
         raise CheckpointError(f"no checkpoint at {path}{hint}")
     try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except OSError as exc:
+        raise CheckpointError(f"cannot read {path} ({exc.strerror})") from None
+    if magic != b"PK\x03\x04" and not magic.startswith(b"\x80"):  # neither .npz nor pickle
+        what = "empty" if not magic else "not an .npz archive"
+        raise CheckpointError(f"{path} is {what}: not a prhea checkpoint")
+    try:
         with np.load(path, allow_pickle=False) as f:
             arrays = {name: f[name] for name in f.files}
     except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:

@@ -385,7 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="train p-RHEA's policy and value networks (Algorithm 1)",
         description="Train p-RHEA (Algorithm 1): plan with the learned prior, execute "
         "T = max(1, floor(L*/2)) steps in the real env, store the samples, learn. The budget "
-        "counts simulator steps spent planning. Ctrl-C or SIGTERM checkpoints and exits 0.",
+        "counts simulator steps spent planning. Ctrl-C or SIGTERM checkpoints and exits 130 "
+        "(a finished run exits 0).",
     )
     train.add_argument("env_id", nargs="?", default=None, help="Gymnasium id, e.g. Hopper-v5")
     train.add_argument(
@@ -748,7 +749,8 @@ def cmd_play(args: argparse.Namespace) -> int:
             bar.close()
             episodes.append(episode)
             if args.save_trajectories is not None:
-                path = args.save_trajectories / f"{args.env_id}-{args.algo}-seed{seed}.npz"
+                name = f"{_file_name(args.env_id)}-{args.algo}-seed{seed}.npz"
+                path = args.save_trajectories / name
                 if path.exists() and not saved:
                     _say(f"prhea: replacing the trajectories of an earlier play in {path.parent}")
                 save_trajectory(path, args.env_id, episode, agent.env_kwargs, planner)
@@ -795,6 +797,12 @@ def cmd_play(args: argparse.Namespace) -> int:
             "executed action"
         )
     return 0
+
+
+def _file_name(env_id: str) -> str:
+    """An env id as part of a file name: a module-qualified id's ':' and a namespace's '/'
+    become '_' (a ':' breaks scp and Windows)."""
+    return env_id.replace(":", "_").replace("/", "_")
 
 
 def _planner_settings(config: PlannerConfig, population_size: int) -> dict[str, Any]:
@@ -875,7 +883,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         except ValueError as exc:  # settings that only conflict together
             raise UsageError(str(exc)) from None
         stamp = time.strftime("%Y%m%d-%H%M%S")
-        out = args.out or Path("runs") / f"{args.env_id}-prhea-{args.seed}-{stamp}"
+        name = f"{_file_name(args.env_id)}-prhea-{args.seed}-{stamp}"
+        out = args.out or Path("runs") / name
         trainer = Trainer.create(config, out, args.threads, args.learner)
     budget = trainer.config.total_budget
     bar = _progress(budget, f"train {trainer.config.env_id}", args.no_progress)
@@ -902,6 +911,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     start = trainer.config.replay_start
+    losses = (counters.policy_loss, counters.value_loss)
+    if len(trainer.buffer) >= start and not all(math.isfinite(loss) for loss in losses):
+        _say(
+            f"prhea: warning: the training diverged (last losses: policy {losses[0]:.3g}, value "
+            f"{losses[1]:.3g}); its networks are not usable: lower --learning-rate"
+        )
     if done and len(trainer.buffer) < start:  # the networks are still the initial ones
         _say(
             f"prhea: note: learning never started: it waits for {start} samples (one per "
@@ -1324,6 +1339,11 @@ def _what_was_kept(args: argparse.Namespace) -> str:
         return "a bench saves nothing: a rerun times every state again"
     if args.command == "report":
         return "a rerun writes the report again, keeping the videos already rendered"
+    if args.command == "train":
+        return (
+            "a run stopped before its first checkpoint saved nothing; one past it resumes "
+            "from its last checkpoint (prhea train --resume RUN_DIR)"
+        )
     return "what finished is saved, and a rerun resumes"
 
 

@@ -42,8 +42,11 @@ def check_reward(
     step in the message. Real play and training check every executed step with it."""
     if not abs(reward - predicted) <= tolerance * max(1.0, abs(reward)):
         raise ForwardModelMismatchError(
-            f"{where}: env reward {reward!r} != predicted {predicted!r}; "
-            "the forward model does not match this env"
+            f"{where}: env reward {float(reward)!r} != predicted {float(predicted)!r}; the "
+            "forward model does not match this env (a reward that depends on the env's "
+            "Python state, such as a goal drawn in reset() or a step counter, or on "
+            "randomness in step(), cannot be predicted from the MuJoCo state: keep it in "
+            "MjData, e.g. in qpos or a mocap body)"
         )
 
 
@@ -222,14 +225,15 @@ def replay_return(path: Path) -> tuple[float, float]:
         env_kwargs = json.loads(str(f["env_kwargs"])) if "env_kwargs" in f.files else {}
     env = gym.make(env_id, **env_kwargs)
     env.reset(seed=seed)
-    total = 0.0
+    replayed = []
     for action in actions:
         _, reward, terminated, truncated, _ = env.step(action)
-        total += float(reward)
+        replayed.append(float(reward))
         if terminated:
             break
     env.close()
-    return total, float(rewards.sum())
+    # summed as the saved rewards are, so that an exact replay gives the same number
+    return float(np.sum(np.array(replayed, dtype=rewards.dtype))), float(rewards.sum())
 
 
 class NoRenderingError(RuntimeError):

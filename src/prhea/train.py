@@ -154,6 +154,11 @@ class TrainConfig:
                 f"replay-start ({self.replay_start}) must be between 0 and the buffer size "
                 f"({self.buffer_size})"
             )
+        if self.batch_size > self.buffer_size:  # each update would cost many buffers' worth
+            raise ValueError(
+                f"batch-size ({self.batch_size}) must be at most the buffer size "
+                f"({self.buffer_size})"
+            )
         if self.value_target_tau is not None and not 0 < self.value_target_tau <= 1:
             raise ValueError(f"value-target-tau must be in (0, 1], got {self.value_target_tau}")
         self.planner_config()  # validates the planner settings
@@ -205,16 +210,22 @@ def _stop_on_signals() -> Iterator[Callable[[], bool]]:
         yield lambda: flag["stop"]
 
 
+# Settings a config.json may hold otherwise than the checkpoint: the budget (a resume's
+# --budget writes it before the next checkpoint) and how often checkpoints are written,
+# which changes no result (`prhea bench --training` writes none in its copy of a run)
+UNRECORDED_SETTINGS = {"budget", "checkpoint_every_cycles", "checkpoint_every_minutes"}
+
+
 def _check_config_matches(run_dir: Path, saved: dict, recorded: dict | None) -> None:
     """Refuse a config.json whose settings differ from those the checkpoint recorded (an
-    edit by hand): the run would go on with settings it did not train with. The budget may
-    differ (`--resume --budget` writes it before the next checkpoint); a setting that one
-    of them lacks (written by another prhea version) is not compared."""
+    edit by hand): the run would go on with settings it did not train with. The
+    `UNRECORDED_SETTINGS` may differ; a setting that one of them lacks (written by another
+    prhea version) is not compared."""
     if not isinstance(recorded, dict):
         return  # a checkpoint older than the record
     changed = [
         f"{key} {json.dumps(recorded[key])} -> {json.dumps(saved[key])}"
-        for key in sorted(set(saved) & set(recorded) - {"budget"})
+        for key in sorted(set(saved) & set(recorded) - UNRECORDED_SETTINGS)
         if json.dumps(saved[key], sort_keys=True) != json.dumps(recorded[key], sort_keys=True)
     ]
     if changed:
