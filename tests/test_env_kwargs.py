@@ -158,7 +158,16 @@ def test_a_model_file_edited_in_place_is_noticed_by_a_grid_and_a_resume(tmp_path
     )
     resumed = cli("train", "--resume", "run", "--budget", "600", "--no-progress")
     assert resumed.returncode == 2 and "Traceback" not in resumed.stderr
-    assert "run trained with xml_file 'my_hopper.xml', which was edited" in resumed.stderr
+    # the run recorded the file's absolute path, so that a resume elsewhere finds it
+    assert f"run trained with xml_file '{xml}', which was edited" in resumed.stderr
+    played = cli(
+        "play", "Hopper-v5", "--algo", "prhea", "--checkpoint", "run", "--max-steps", "1",
+        "--no-progress",
+    )  # fmt: skip
+    assert played.returncode == 0, played.stderr  # it plays, and says the model changed
+    assert f"warning: xml_file '{xml}' was edited (or removed) since the networks" in (
+        played.stderr
+    )
 
 
 def test_bench_of_a_checkpoint_times_the_env_and_optimiser_it_trained_with(tmp_path):

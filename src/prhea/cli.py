@@ -661,6 +661,21 @@ def _say_env_kwargs(args: argparse.Namespace, used: dict[str, Any], trained: dic
             f"prhea: warning: the networks were trained with --env-kwargs {shown}; this play "
             f"uses {' '.join(env_kwargs_options(used))}"
         )
+    if used == trained:  # the model files the run recorded: edited since?
+        from prhea.sim.userenv import env_files
+
+        try:
+            recorded = json.loads((Path(args.checkpoint) / "config.json").read_text())
+            recorded = recorded.get("env_files") or {}
+        except (OSError, ValueError, AttributeError):
+            recorded = {}
+        now = env_files(used)
+        for key in sorted(set(recorded) & set(now)):
+            if recorded[key] != now[key]:
+                _say(
+                    f"prhea: warning: {key} {used[key]!r} was edited (or removed) since the "
+                    "networks were trained in it"
+                )
 
 
 def _plan_as_trained(args: argparse.Namespace) -> None:
@@ -839,13 +854,14 @@ def _check_video_path(path: Path) -> None:
 
 def _train_config(args: argparse.Namespace) -> TrainConfig:
     """The `TrainConfig` of a new `prhea train` run from its options."""
+    from prhea.sim.userenv import resolve_env_kwargs
     from prhea.train import TrainConfig
 
     return TrainConfig(
         env_id=args.env_id,
         seed=args.seed,
         budget=args.budget or 0,
-        env_kwargs=args.env_kwargs,
+        env_kwargs=resolve_env_kwargs(args.env_kwargs),  # a resume elsewhere finds the file
         **_planner_fields(args),
         buffer_size=args.buffer_size,
         replay_start=(

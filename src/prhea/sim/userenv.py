@@ -17,14 +17,21 @@ FILE_KWARGS = ("xml_file",)
 
 
 def resolve_env_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """`kwargs` with a relative model file that exists here made absolute: Gymnasium looks
-    for a bare file name among its own assets, not where the command runs."""
-    resolved = dict(kwargs)
+    """`kwargs` with a relative model file made absolute, relative to where the command
+    runs, unless it names one of Gymnasium's own assets and no file here: Gymnasium looks
+    for every relative path among its assets, so that a missing file would be reported
+    there and not here."""
+    resolved = dict(kwargs or {})
     for key in FILE_KWARGS:
         value = resolved.get(key)
-        if isinstance(value, str) and not os.path.isabs(value) and os.path.isfile(value):
+        relative = isinstance(value, str) and not os.path.isabs(value)
+        if relative and (os.path.isfile(value) or not (_GYMNASIUM_ASSETS / value).is_file()):
             resolved[key] = os.path.abspath(value)
     return resolved
+
+
+# Where Gymnasium's MuJoCo envs look for a relative xml_file
+_GYMNASIUM_ASSETS = Path(gym.__file__).parent / "envs" / "mujoco" / "assets"
 
 
 def env_files(kwargs: dict[str, Any]) -> dict[str, str]:
