@@ -682,14 +682,22 @@ def _plan_as_trained(args: argparse.Namespace) -> None:
     """p-RHEA plays with the optimiser and control parametrisation its networks were trained
     with (a run directory records them), for those not given on the command line, and says
     so: a policy fitted to iCEM over knots is not CMA-ES's per step. H and NG stay the
-    play's own (20 and 5 by default, the paper's)."""
-    path = Path(args.checkpoint) / "config.json"
-    if not path.is_file():
-        return  # a checkpoint file, or the shipped priors (all CMA-ES per step)
+    play's own (20 and 5 by default, the paper's). A checkpoint file records them in its
+    header; the shipped priors are all CMA-ES per step."""
+    from prhea.checkpoint import CheckpointError, load
+
+    path = Path(args.checkpoint)
     try:
-        trained = json.loads(path.read_text())["config"]
-    except (OSError, ValueError, KeyError, TypeError):
+        if (path / "config.json").is_file():
+            trained = json.loads((path / "config.json").read_text())["config"]
+        elif path.is_file():  # a training checkpoint's header holds its run's config
+            trained = load(path)[0].get("config") or {}
+        else:
+            return
+    except (OSError, ValueError, KeyError, TypeError, CheckpointError):
         return  # PlannerAgent names what is wrong with the run
+    if not isinstance(trained, dict):
+        return
     adopted = {}
     if "optimizer" not in args.explicit and trained.get("optimizer", args.optimizer) != (
         args.optimizer
