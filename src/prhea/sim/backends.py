@@ -8,7 +8,7 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from prhea import kernel as native_library
 from prhea.sim import native
 from prhea.sim.envcopy import EnvCopyModel
-from prhea.sim.mujoco import SUPPORTED, ForwardModel, UnsupportedEnvError
+from prhea.sim.mujoco import PAPER_TASKS, SUPPORTED, ForwardModel, UnsupportedEnvError
 from prhea.sim.native import NativeModel
 from prhea.sim.tasks import native_task
 from prhea.sim.threaded import ThreadedModel
@@ -39,7 +39,12 @@ def make_forward_model(
         ) from None
     if backend == "env-copy" or task is None:
         if backend not in ("auto", "env-copy"):
-            raise UnsupportedEnvError(f"backend {backend!r} needs a native task; {SUPPORTED}")
+            name = unwrapped.spec.id if unwrapped.spec else type(unwrapped).__name__
+            raise UnsupportedEnvError(
+                f"backend {backend!r} runs the paper's eight tasks only "
+                f"({', '.join(PAPER_TASKS)}); {name} plans with --backend env-copy (or auto), "
+                "through its own step"
+            )
         return EnvCopyModel(env, threads)
     kernel = native.load() if backend in ("auto", "native") else None
     if kernel is not None:
