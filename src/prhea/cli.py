@@ -855,9 +855,14 @@ def _check_video_path(path: Path) -> None:
         raise UsageError(f"--video writes MP4 files: give a FILE ending in .mp4, not {path}")
     if path.is_dir():
         raise UsageError(f"--video {path} is a directory; give a FILE ending in .mp4")
-    path.parent.mkdir(parents=True, exist_ok=True)  # an OSError names the path
-    with tempfile.TemporaryFile(dir=path.parent):  # the recorder writes its frames there
-        pass
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path.parent):  # the recorder writes its frames there
+            pass
+    except OSError as exc:  # named by the folder, not by the probe's temporary file
+        raise UsageError(
+            f"--video {path}: cannot write in {path.parent} ({exc.strerror})"
+        ) from None
 
 
 def _train_config(args: argparse.Namespace) -> TrainConfig:
@@ -1206,6 +1211,8 @@ def _check_resume_options(args: argparse.Namespace) -> None:
             has = flat[name]
             if name == "max_episode_steps" and has is None:
                 has = "the env's own time limit"
+            elif has is None and name in option_fields():
+                has = f"{flat.get('optimizer', 'cmaes')}'s default"
             conflicts.append(f"{option} {given} (the run has {has})")
     if conflicts:
         raise UsageError(
