@@ -49,6 +49,7 @@ class BenchResult:
     knots: int | None = None
     interpolation: str | None = None
     seed: int = 0
+    backend: str = ""
 
     def as_dict(self) -> dict:
         return {
@@ -58,6 +59,7 @@ class BenchResult:
             "knots": self.knots,
             "interpolation": self.interpolation,
             "seed": self.seed,
+            "backend": self.backend,
             "threads": self.threads,
             "horizon": self.horizon,
             "population_size": self.population_size,
@@ -218,6 +220,7 @@ def run_bench(
         knots=config.knots,
         interpolation=config.interpolation if config.knots else None,
         seed=seed,
+        backend=model.backend,
     )
 
 

@@ -794,6 +794,7 @@ def cmd_play(args: argparse.Namespace) -> int:
         "algo": args.algo,
         **planner,
         "threads": agent.model.threads,
+        "backend": agent.model.backend,
         "max_steps": max_steps,
         "episodes": [e.summary() for e in episodes],
         "mean": float(scores.mean()),

@@ -69,6 +69,8 @@ class _GenericTask(Task):
 class EnvCopyModel(ForwardModel):
     """Exact path for any `MujocoEnv`: its own `step` on per-thread deep copies of the env."""
 
+    backend = "env-copy"  # what `--backend` calls it
+
     def __init__(self, env: gym.Env, threads: int | None = None) -> None:
         if not callable(getattr(env.unwrapped, "_get_obs", None)):
             # the observation of a captured state (the policy prior's input) is the env's own

@@ -149,6 +149,8 @@ ActionSource = Callable[[int, int, np.ndarray, Record], np.ndarray]
 class ForwardModel:
     """Batched, exact simulation of one Gymnasium MuJoCo env (see the module docstring)."""
 
+    backend = ""  # set by each backend: "native", "threads" or "env-copy"
+
     def __init__(self, env: gym.Env, task: Task, threads: int | None = None) -> None:
         if threads is not None and not 1 <= threads <= MAX_THREADS:
             raise ValueError(f"threads must be between 1 and {MAX_THREADS}, got {threads}")

@@ -164,6 +164,8 @@ class NativeModel(ForwardModel):
     a sequence at its first step outside the task's healthy ranges.
     """
 
+    backend = "native"  # what `--backend` calls it
+
     def __init__(self, env: gym.Env, task: Task, kernel: Kernel, threads: int | None) -> None:
         super().__init__(env, task, threads)
         self.kernel = kernel

@@ -22,6 +22,8 @@ from prhea.sim.tasks import Record, Task
 class ThreadedModel(ForwardModel):
     """Python threads calling `mj_step` (GIL released), for tasks reading derived quantities."""
 
+    backend = "threads"  # what `--backend` calls it
+
     def __init__(self, env: gym.Env, task: Task, threads: int | None = None) -> None:
         super().__init__(env, task, threads)
         self._datas = [mujoco.MjData(self.model) for _ in range(self.threads)]
