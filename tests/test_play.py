@@ -169,3 +169,19 @@ def test_prhea_plays_with_the_optimiser_and_knots_its_networks_trained_with(tmp_
     played = json.loads(result.stdout)
     assert (played["optimizer"], played["knots"], played["interpolation"]) == ("mppi", 3, "zero")
     assert "planning as the networks were trained" not in result.stderr
+
+
+def test_the_examples_own_task_plays_through_its_env_copies():
+    # examples/swing_task.py, the README's task of one's own: a module that registers a
+    # MujocoEnv with its own XML, planned exactly through copies of the env
+    root = Path(__file__).parents[1]
+    result = subprocess.run(
+        [sys.executable, "-m", "prhea.cli", "play", "swing_task:Swing-v0", "--max-steps", "3",
+         "--generations", "2", "--threads", "1", "--json"],
+        capture_output=True, text=True, timeout=120,
+        env={**os.environ, "PYTHONPATH": str(root / "examples")},
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    played = json.loads(result.stdout)
+    assert played["backend"] == "env-copy" and played["episodes"][0]["length"] == 3
+    assert -1.1 * 3 <= played["mean"] <= -0.8 * 3  # the pole starts hanging: height near -1
