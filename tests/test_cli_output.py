@@ -2,6 +2,7 @@
 interrupted play that says what it kept, help that states defaults, no MuJoCo log file, one
 reward check, and no reference to a file the repository lacks."""
 
+import json
 import re
 import subprocess
 import sys
@@ -41,6 +42,22 @@ def test_ctrl_c_in_play_says_what_was_kept(monkeypatch, capsys, tmp_path):
     assert cli.main([*args, "--save-trajectories", str(tmp_path)]) == 130
     err = capsys.readouterr().err
     assert f"trajectories are in {tmp_path}" in err and "a rerun resumes" not in err
+
+
+def test_ctrl_c_in_play_json_prints_the_finished_episodes(monkeypatch, capsys):
+    plan, calls = Planner.plan, []
+
+    def plan_then_stop(self, state):  # Ctrl-C in the second episode's first step
+        calls.append(1)
+        if len(calls) > 3:
+            raise KeyboardInterrupt
+        return plan(self, state)
+
+    monkeypatch.setattr(Planner, "plan", plan_then_stop)
+    args = ["play", "InvertedPendulum-v5", "--max-steps", "3", "--episodes", "4", "--json"]
+    assert cli.main([*args, "--generations", "1", "--threads", "1"]) == 130
+    played = json.loads(capsys.readouterr().out)
+    assert played["interrupted"] and [e["length"] for e in played["episodes"]] == [3]
 
 
 def test_play_help_states_the_max_steps_default():

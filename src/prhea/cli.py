@@ -785,24 +785,18 @@ def cmd_play(args: argparse.Namespace) -> int:
                     f"{episode.wall_s:.1f} s",
                     file=sys.stderr,
                 )
+    except KeyboardInterrupt:
+        if args.json and episodes:  # the finished episodes, for a script reading stdout
+            print(
+                json.dumps(
+                    {**_play_result(args, agent, planner, max_steps, episodes), "interrupted": True}
+                )
+            )
+        raise
     finally:
         agent.close()
-    scores = np.array([e.score for e in episodes])
-    per_action = sum(e.sim_steps for e in episodes) / max(sum(e.length for e in episodes), 1)
-    result = {
-        "env": args.env_id,
-        "algo": args.algo,
-        **planner,
-        "threads": agent.model.threads,
-        "backend": agent.model.backend,
-        "max_steps": max_steps,
-        "episodes": [e.summary() for e in episodes],
-        "mean": float(scores.mean()),
-        "std": float(scores.std()),
-        "sim_steps_per_action": per_action,
-    }
-    if agent.env_kwargs:
-        result["env_kwargs"] = agent.env_kwargs
+    result = _play_result(args, agent, planner, max_steps, episodes)
+    per_action = result["sim_steps_per_action"]
     if args.json:
         print(json.dumps(result))
     else:
@@ -821,6 +815,29 @@ def cmd_play(args: argparse.Namespace) -> int:
             "executed action"
         )
     return 0
+
+
+def _play_result(
+    args: argparse.Namespace, agent: Any, planner: dict, max_steps: int, episodes: list
+) -> dict[str, Any]:
+    """`prhea play --json`'s object: the planner, the env, each episode and their return."""
+    scores = np.array([e.score for e in episodes])
+    per_action = sum(e.sim_steps for e in episodes) / max(sum(e.length for e in episodes), 1)
+    result = {
+        "env": args.env_id,
+        "algo": args.algo,
+        **planner,
+        "threads": agent.model.threads,
+        "backend": agent.model.backend,
+        "max_steps": max_steps,
+        "episodes": [e.summary() for e in episodes],
+        "mean": float(scores.mean()),
+        "std": float(scores.std()),
+        "sim_steps_per_action": per_action,
+    }
+    if agent.env_kwargs:
+        result["env_kwargs"] = agent.env_kwargs
+    return result
 
 
 def _file_name(env_id: str) -> str:
