@@ -226,7 +226,7 @@ def _check_config_matches(run_dir: Path, saved: dict, recorded: dict | None) -> 
     changed = [
         f"{key} {json.dumps(recorded[key])} -> {json.dumps(saved[key])}"
         for key in sorted(set(saved) & set(recorded) - UNRECORDED_SETTINGS)
-        if json.dumps(saved[key], sort_keys=True) != json.dumps(recorded[key], sort_keys=True)
+        if not _same_setting(key, saved[key], recorded[key], saved.get("env_id"))
     ]
     if changed:
         raise checkpoint.CheckpointError(
@@ -234,6 +234,23 @@ def _check_config_matches(run_dir: Path, saved: dict, recorded: dict | None) -> 
             f"({', '.join(changed)}): it was edited; put the recorded settings back, or start "
             "a new run for new ones"
         )
+
+
+def _same_setting(key: str, a: Any, b: Any, env_id: Any) -> bool:
+    if json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True):
+        return True
+    if key == "max_episode_steps" and (a is None) != (b is None):
+        # older runs recorded the env's own time limit as a number; now None stands for it
+        import gymnasium
+
+        from prhea.play import episode_limit
+
+        try:
+            limit = episode_limit(None, gymnasium.spec(env_id))
+        except Exception:  # an id that no longer resolves: not the same then
+            return False
+        return (b if a is None else a) == limit
+    return False
 
 
 def check_buffer_memory(buffer_size: int, obs_dim: int, action_dim: int) -> None:
