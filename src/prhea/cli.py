@@ -1005,9 +1005,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         make_env(task, **grid.env_kwargs.get(task, {})).close()
     out = args.out or Path("experiments") / grid.name
     check_out(out)
-    if saved_name(out) not in (None, grid.name):  # the jobs still say whether they match
+    held = saved_name(out)
+    if held not in (None, grid.name):  # the jobs still say whether they match
         _say(
-            f"prhea: note: {out} holds the experiment {saved_name(out)!r}; this grid, "
+            f"prhea: note: {out} holds the experiment {held!r}; this grid, "
             f"{grid.name!r}, runs there and takes its name"
         )
     jobs = select_jobs(jobs_of(grid), tuple(args.only))
