@@ -113,6 +113,27 @@ def test_generic_mujoco_env_uses_env_copies_and_matches():
     assert_matches(env, model, actions)
 
 
+def test_env_copies_carry_each_sequence_between_steps_and_calls():
+    """env-copy keeps sequence i's state in its own env copy: closed-loop rollouts (one call
+    per step) match the env's own step, and a later call from another start with more
+    sequences starts every copy afresh."""
+    env = reachable_env("Reacher-v5", seed=1, steps=5)
+    model = make_forward_model(env, threads=2)
+    assert isinstance(model, EnvCopyModel)
+    start = model.capture(env.unwrapped.data)
+    closed = model.simulate_policy(start, mlp_policy(model, 5, 12), 5, 12, record_obs=True)
+    for i, (rewards, observations, _) in enumerate(ground_truth(env, closed.actions)):
+        np.testing.assert_allclose(closed.rewards[i], rewards, rtol=0, atol=TOLERANCE)
+        np.testing.assert_allclose(closed.obs[i], observations, rtol=0, atol=TOLERANCE)
+    space = env.unwrapped.action_space
+    for action in np.random.default_rng(5).uniform(space.low, space.high, (7, 2)):
+        env.step(action)  # another start
+    actions = np.random.default_rng(6).uniform(space.low, space.high, (8, 10, 2))
+    assert_matches(env, model, actions)
+    assert_matches(env, model, actions[:3])
+    model.close()
+
+
 def test_custom_reward_weights_are_read_from_the_env():
     env = make_env("Hopper-v5", ctrl_cost_weight=0.5, healthy_reward=3.0)
     env.reset(seed=0)

@@ -1,8 +1,10 @@
 """The env-copy backend: any Gymnasium `MujocoEnv`, exact but slower.
 
-Each thread owns a deep copy of the env; a sequence restores the start state into it with
-`mj_copyData` and calls the env's own `step`, so any reward, termination and observation
-(custom XML or class) is the env's own.
+Each sequence slot owns a deep copy of the env, made once and reused by every call: a call
+copies the start state into the first N copies' MjData with `mj_copyData` (3 us for a small
+model; a new MjData allocates the model's whole arena, 0.8 ms for a one-joint model) and the
+threads call each copy's own `step`, so any reward, termination and observation (custom XML
+or class) is the env's own, and a sequence's state stays in its copy between calls.
 
 A captured state is a whole copy of the env's MjData: an env's `step` may read any quantity
 MuJoCo derived in the step before (Reacher's reward reads body positions, `xpos`, computed
@@ -81,7 +83,8 @@ class EnvCopyModel(ForwardModel):
                 "it (return the observation that step() and reset_model() return)"
             )
         super().__init__(env, _GenericTask(env.unwrapped), threads)
-        self._envs = [copy.deepcopy(self.env) for _ in range(self.threads)]
+        self._probe = copy.deepcopy(self.env)  # reads observations of captured states
+        self._copies: list[Any] = []  # one env per sequence slot, grown on demand
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self._data_fields = fixed_size_fields(self.model)
 
@@ -122,15 +125,19 @@ class EnvCopyModel(ForwardModel):
         return SimState(base.physics, base.warmstart, record, copy.copy(data))
 
     def _observe(self, data: Any) -> np.ndarray:
-        probe = self._envs[0]
+        probe = self._probe
         mujoco.mj_copyData(probe.data, probe.model, data)
         return np.asarray(probe._get_obs(), dtype=np.float64).ravel()
 
     def _initial_states(self, start: SimState, n: int) -> Any:
-        snapshots = np.empty(n, dtype=object)
+        """The first n env copies, each holding `start`: a sequence's state is its copy."""
+        while len(self._copies) < n:
+            self._copies.append(copy.deepcopy(self._probe))
+        envs = np.empty(n, dtype=object)
         for i in range(n):
-            snapshots[i] = start.snapshot
-        return snapshots
+            mujoco.mj_copyData(self._copies[i].data, self.model, start.snapshot)
+            envs[i] = self._copies[i]
+        return envs
 
     @staticmethod
     def _take(states: Any, idx: np.ndarray) -> Any:
@@ -150,14 +157,11 @@ class EnvCopyModel(ForwardModel):
             "reward": np.empty((m, k)),
             "terminated": np.empty((m, k)),
         }
-        new_states = np.empty(m, dtype=object)
-
         next_sequence = itertools.count().__next__
 
         def work(worker: int) -> None:
-            env = self._envs[worker]
             while (i := next_sequence()) < m:
-                mujoco.mj_copyData(env.data, env.model, states[i])
+                env = states[i]
                 for t in range(k):
                     observation, reward, terminated, _, _ = self._step(env, actions[i, t])
                     rec["obs"][i, t] = np.asarray(observation).ravel()
@@ -166,10 +170,9 @@ class EnvCopyModel(ForwardModel):
                     rec["time"][i, t] = env.data.time
                     rec["qpos"][i, t] = env.data.qpos
                     rec["qvel"][i, t] = env.data.qvel
-                new_states[i] = copy.copy(env.data)
 
         run_workers(self._pool, work, self.threads)
-        return new_states, rec
+        return states, rec
 
     def _step(self, env: Any, action: np.ndarray) -> tuple:
         """The copy's own `step`; its failure is the env's, said in one line."""
