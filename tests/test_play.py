@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -98,7 +99,8 @@ import sys
 from pathlib import Path
 import gymnasium as gym, imageio.v3 as iio, numpy as np
 from prhea.play import NoRenderingError, VideoRecorder
-env = gym.make("Hopper-v5", render_mode="rgb_array", width=160, height=120)
+kwargs = {"xml_file": sys.argv[2]} if len(sys.argv) > 2 else {}
+env = gym.make("Hopper-v5", render_mode="rgb_array", width=160, height=120, **kwargs)
 env.reset(seed=0)
 recorder = VideoRecorder(env, Path(sys.argv[1]))
 try:
@@ -117,9 +119,17 @@ print(orange[0].sum(), orange[-1].sum())
 """
 
 
-def test_videos_follow_a_robot_that_walks_away(tmp_path):
+@pytest.mark.parametrize("camera", ["the model's track camera", "no camera"])
+def test_videos_follow_a_robot_that_walks_away(tmp_path, camera):
+    model = []
+    if camera == "no camera":  # a robot of one's own: the free camera tracks its root body
+        xml = Path(gym.__file__).parent / "envs" / "mujoco" / "assets" / "hopper.xml"
+        text = "".join(line for line in xml.open() if "<camera" not in line)
+        assert text != xml.read_text()
+        (tmp_path / "hopper.xml").write_text(text)
+        model = [str(tmp_path / "hopper.xml")]
     result = subprocess.run(
-        [sys.executable, "-c", FOLLOW_SCRIPT, str(tmp_path / "h.mp4")],
+        [sys.executable, "-c", FOLLOW_SCRIPT, str(tmp_path / "h.mp4"), *model],
         capture_output=True, text=True, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"},
     )  # fmt: skip
     if result.returncode == 3:

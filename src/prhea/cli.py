@@ -371,8 +371,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         default=None,
         help="record the first episode as an MP4 file, FILE ending in .mp4 (offscreen MuJoCo "
-        "rendering, through the model's tracking camera where it has one; MUJOCO_GL defaults "
-        "to egl)",
+        "rendering, through the model's tracking camera where it has one, else tracking a "
+        "robot that moves about by its root body; MUJOCO_GL defaults to egl)",
     )
     play.add_argument(
         "--json", action="store_true", help="print one JSON object on stdout and nothing else"

@@ -253,20 +253,40 @@ def tracking_camera(model: mujoco.MjModel) -> int:
     return -1
 
 
+def moving_root(model: mujoco.MjModel) -> int:
+    """The root body of a robot that moves about (its body has a free joint, or two or more
+    joints of its own, as a planar walker's rootx and rootz), or -1 for none: a fixed base,
+    or a cart on its one slider, which a still camera shows best."""
+    import mujoco
+
+    for joint in range(model.njnt):
+        body = int(model.jnt_bodyid[joint])
+        free = int(model.jnt_type[joint]) == int(mujoco.mjtJoint.mjJNT_FREE)
+        if free or int(model.body_jntnum[body]) >= 2:
+            return int(model.body_rootid[body])
+    return -1
+
+
 class VideoRecorder:
     """Frames of `env.render()` into an MP4 file, written atomically when closed.
 
     Where the model has a camera that follows the robot, the frames come from it:
     Gymnasium's default free camera stays where the episode started, and a Hopper leaves its
-    view within a few seconds."""
+    view within a few seconds. A model without one whose robot moves about is filmed by the
+    free camera tracking the robot's root body (`mjCAMERA_TRACKING`)."""
 
     def __init__(self, env: gym.Env, path: Path) -> None:
         import imageio.v2 as imageio
 
         renderer = getattr(env.unwrapped, "mujoco_renderer", None)
+        self.renderer, self.follow = renderer, -1
         # camera_id -1 is the free camera, Gymnasium's choice where none was asked for
         if renderer is not None and renderer.camera_id == -1:
-            renderer.camera_id = tracking_camera(env.unwrapped.model)
+            model = env.unwrapped.model
+            renderer.camera_id = tracking_camera(model)
+            if renderer.camera_id == -1 and (root := moving_root(model)) >= 0:
+                # None: Gymnasium's viewer then leaves the camera's type as set here
+                renderer.camera_id, self.follow = None, root
         self.env, self.path = env, Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(
@@ -279,6 +299,13 @@ class VideoRecorder:
 
     def __call__(self) -> None:
         try:
+            if self.follow >= 0 and getattr(self.renderer, "viewer", None) is None:
+                self.env.render()  # makes the viewer, whose camera is then set to follow
+            if self.follow >= 0:
+                import mujoco
+
+                camera = self.renderer.viewer.cam
+                camera.type, camera.trackbodyid = mujoco.mjtCamera.mjCAMERA_TRACKING, self.follow
             frame = self.env.render()
         except Exception as exc:  # the GL backends raise many kinds of errors
             raise NoRenderingError(
