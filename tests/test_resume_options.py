@@ -43,14 +43,18 @@ def test_options_that_conflict_with_the_saved_run_are_named(run_dir):
     assert (run_dir / "config.json").read_bytes() == config
 
 
-def test_options_equal_to_the_saved_run_and_the_budget_may_be_given(run_dir):
+def test_options_equal_to_the_saved_run_the_budget_and_the_cadence_may_be_given(run_dir):
     steps = json.loads((run_dir / "config.json").read_text())["config"]["budget"]
     result = run_cli(
         "train", "--resume", str(run_dir), "--seed", "1", "--horizon", "20",
-        "--budget", str(steps + 2000), "--threads", "1", "--no-progress",
+        "--budget", str(steps + 2000), "--threads", "1", "--checkpoint-every", "3",
+        "--checkpoint-minutes", "0.5", "--no-progress",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    assert json.loads((run_dir / "config.json").read_text())["config"]["budget"] == steps + 2000
+    config = json.loads((run_dir / "config.json").read_text())["config"]
+    assert config["budget"] == steps + 2000
+    # the new cadence is the run's from now on
+    assert (config["checkpoint_every_cycles"], config["checkpoint_every_minutes"]) == (3, 0.5)
 
 
 @pytest.mark.parametrize(
@@ -101,4 +105,7 @@ def test_a_finished_run_given_its_own_budget_has_nothing_left_to_do(tmp_path):
 def test_help_lists_what_a_resume_may_change():
     result = run_cli("train", "--help")
     text = " ".join(result.stdout.split())
-    assert "only --budget (no less than the steps done), --threads and --learner may change" in text
+    assert (
+        "only --budget (no less than the steps done), --threads, --learner, --checkpoint-every "
+        "and --checkpoint-minutes may change"
+    ) in text

@@ -412,8 +412,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="RUN_DIR",
         help="continue the run in RUN_DIR exactly where its checkpoint stopped, with its saved "
-        "settings; only --budget (no less than the steps done), --threads and --learner may "
-        "change, and any other option that differs from the run's is an error",
+        "settings; only --budget (no less than the steps done), --threads, --learner, "
+        "--checkpoint-every and --checkpoint-minutes may change, and any other option that "
+        "differs from the run's is an error",
     )
     train.add_argument(
         "--checkpoint-every",
@@ -918,7 +919,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if args.resume is not None:
         _check_resume_options(args)
-        trainer = Trainer.resume(args.resume, args.threads, args.budget, args.learner)
+        given = getattr(args, "explicit", set())
+        cadence = {
+            field: getattr(args, dest) for dest, field in _OPTION_FIELDS.items() if dest in given
+        }
+        trainer = Trainer.resume(args.resume, args.threads, args.budget, args.learner, cadence)
     else:
         if args.env_id is None:
             raise UsageError("give ENV_ID, or --resume RUN_DIR")
@@ -1180,7 +1185,14 @@ def _bench_training(args: argparse.Namespace) -> int:
 
 
 # What `train --resume` may change; every other option must agree with the saved run.
-RESUME_OPTIONS = ("budget", "threads", "learner", "no_progress")
+RESUME_OPTIONS = (
+    "budget",
+    "threads",
+    "learner",
+    "no_progress",
+    "checkpoint_every",
+    "checkpoint_minutes",
+)
 _OPTION_FIELDS = {  # option dest -> TrainConfig field, where the names differ
     "checkpoint_every": "checkpoint_every_cycles",
     "checkpoint_minutes": "checkpoint_every_minutes",
@@ -1236,8 +1248,8 @@ def _check_resume_options(args: argparse.Namespace) -> None:
     if conflicts:
         raise UsageError(
             f"--resume {args.resume} continues the saved run; these options would change it: "
-            f"{', '.join(conflicts)}. Only --budget, --threads and --learner may change on a "
-            "resume; start a new run for other settings"
+            f"{', '.join(conflicts)}. Only --budget, --threads, --learner and the checkpoint "
+            "cadence may change on a resume; start a new run for other settings"
         )
 
 

@@ -369,7 +369,10 @@ class Trainer:
         threads: int | None = None,
         budget: int | None = None,
         learner: str = "auto",
+        cadence: dict[str, float] | None = None,
     ) -> Trainer:
+        """Continue the run in `run_dir`; `budget`, `threads`, `learner` and `cadence` (new
+        `checkpoint_every_cycles` / `checkpoint_every_minutes`) may differ from its own."""
         run_dir = Path(run_dir)
         if not (run_dir / "config.json").exists():
             raise checkpoint.CheckpointError(
@@ -377,7 +380,7 @@ class Trainer:
             )
         lock = DirectoryLock(run_dir, "run directory")
         try:
-            trainer = cls._resume_locked(run_dir, threads, budget, learner)
+            trainer = cls._resume_locked(run_dir, threads, budget, learner, cadence or {})
         except BaseException:
             lock.release()
             raise
@@ -386,7 +389,12 @@ class Trainer:
 
     @classmethod
     def _resume_locked(
-        cls, run_dir: Path, threads: int | None, budget: int | None, learner: str
+        cls,
+        run_dir: Path,
+        threads: int | None,
+        budget: int | None,
+        learner: str,
+        cadence: dict[str, float],
     ) -> Trainer:
         try:
             payload = json.loads((run_dir / "config.json").read_text())
@@ -408,7 +416,11 @@ class Trainer:
             ran_with = TrainConfig(**saved).total_budget
             if budget is not None:
                 saved = {**saved, "budget": budget}
-            config = TrainConfig(**saved)
+            unknown = set(cadence) - {"checkpoint_every_cycles", "checkpoint_every_minutes"}
+            if unknown:
+                raise TypeError(f"not a checkpoint cadence: {', '.join(sorted(unknown))}")
+            changed = {k: v for k, v in cadence.items() if saved.get(k) != v}
+            config = TrainConfig(**{**saved, **cadence})
         except (TypeError, ValueError) as exc:
             raise checkpoint.CheckpointError(f"{run_dir}/config.json is invalid ({exc})") from None
         if header.get("versions", {}).get("mujoco") != checkpoint.versions()["mujoco"]:
@@ -447,7 +459,7 @@ class Trainer:
             raise checkpoint.CheckpointError(
                 f"--budget {budget} is below the {done} simulator steps {run_dir} has done"
             )
-        if budget is not None:  # the next plain --resume keeps the new budget
+        if budget is not None or changed:  # the next plain --resume keeps them
             trainer._write_config()
         return trainer
 
