@@ -81,6 +81,20 @@ def test_the_cli_prints_a_repeated_mujoco_warning_once():
     assert len(lines) == 1 and "settotalmass" in lines[0], result.stderr
 
 
+def test_a_deprecation_in_gymnasiums_own_model_file_is_not_shown(tmp_path):
+    # half_cheetah.xml's settotalmass: not the user's to fix; the same XML of one's own is
+    import gymnasium
+
+    xml = Path(gymnasium.__file__).parent / "envs" / "mujoco" / "assets" / "half_cheetah.xml"
+    (tmp_path / "cheetah.xml").write_text(xml.read_text())
+    play = [sys.executable, "-m", "prhea.cli", "play", "HalfCheetah-v5", "--max-steps", "1"]
+    play += ["--generations", "1", "--horizon", "2", "--no-progress"]
+    for kwargs, shown in (([], 0), (["--env-kwargs", f"xml_file:{tmp_path}/cheetah.xml"], 1)):
+        result = subprocess.run([*play, *kwargs], capture_output=True, text=True)
+        assert result.returncode == 0, result.stderr
+        assert result.stderr.count("'settotalmass' is deprecated") == shown, result.stderr
+
+
 def test_play_help_names_every_shipped_prior():
     result = subprocess.run(
         [sys.executable, "-m", "prhea.cli", "play", "--help"], capture_output=True, text=True

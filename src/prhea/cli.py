@@ -1412,14 +1412,17 @@ def _what_was_kept(args: argparse.Namespace) -> str:
 def _quiet_mujoco_warnings() -> None:
     """MuJoCo prints model-compiler warnings on stdout; send them to stderr instead, each
     distinct message once per process (Gymnasium's HalfCheetah XML warns at every load, and
-    a command loads a task's model several times)."""
+    a command loads a task's model several times), but for a deprecation in one of
+    Gymnasium's own model files, which is not the user's to act on."""
     import mujoco
+
+    from prhea.sim.mujoco import asset_deprecation
 
     seen: set[str] = set()
 
     def warn(message: str) -> None:
         message = message.strip()
-        if message not in seen:
+        if message not in seen and not asset_deprecation(message):
             seen.add(message)
             print(f"MuJoCo: {message}", file=sys.stderr)
 
