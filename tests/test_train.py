@@ -13,7 +13,7 @@ import pytest
 
 from prhea import checkpoint
 from prhea.optim import OPTIMIZERS
-from prhea.train import PROGRESS_COLUMNS, TrainConfig, Trainer
+from prhea.train import PROGRESS_COLUMNS, TrainConfig, Trainer, learning_start
 
 TINY = dict(
     env_id="InvertedPendulum-v5",
@@ -62,6 +62,22 @@ def test_resume_equals_uninterrupted(tmp_path, settings):
     assert progress_rows(tmp_path / "stopped") == progress_rows(tmp_path / "straight")
     assert (tmp_path / "straight" / "curve.png").stat().st_size > 0
     assert list((tmp_path / "straight" / "tb").glob("events.out.tfevents.*"))
+
+
+def test_curve_marks_where_learning_starts(tmp_path):
+    # the end of the last episode before the buffer held replay_start samples (the first
+    # episode of this run lasts 144 steps)
+    config = TrainConfig(**{**TINY, "replay_start": 150})
+    trainer = Trainer.create(config, tmp_path / "run", threads=1)
+    trainer.run()
+    trainer.close()
+    rows = list(csv.DictReader((tmp_path / "run" / "progress.csv").open()))
+    first = next(i for i, r in enumerate(rows) if r["policy_loss"] != "nan")
+    assert first > 0  # the test's run has episodes before learning
+    assert int(rows[first - 1]["executed_steps"]) < config.replay_start
+    assert int(rows[first]["executed_steps"]) >= config.replay_start
+    assert learning_start(rows) == float(rows[first - 1]["sim_steps"])
+    assert learning_start(rows[:first]) is None
 
 
 def test_a_resume_on_a_machine_whose_arithmetic_differs_warns(tmp_path, monkeypatch):

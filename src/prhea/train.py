@@ -716,6 +716,15 @@ def _restore_time_limit(env: Any, steps: int) -> None:
         env = getattr(env, "env", None)
 
 
+def learning_start(rows: list[dict[str, str]]) -> float | None:
+    """The simulator steps at which learning started: the end of the last episode before
+    the first one whose losses are recorded (progress.csv rows; None if none has them)."""
+    for i, row in enumerate(rows):
+        if np.isfinite(float(row["policy_loss"])):
+            return float(rows[i - 1]["sim_steps"]) if i else 0.0
+    return None
+
+
 def draw_curve(progress_csv: Path, out: Path, env_id: str) -> None:
     """Episode score against simulator steps, written atomically as PNG."""
     import matplotlib
@@ -734,6 +743,9 @@ def draw_curve(progress_csv: Path, out: Path, env_id: str) -> None:
         window = max(5, len(y) // 20)
         smooth = np.convolve(y, np.ones(window) / window, mode="valid")
         ax.plot(x[window - 1 :] / 1e6, smooth, "-", label=f"mean of {window} episodes")
+    start = learning_start(rows)
+    if start is not None:
+        ax.axvline(start / 1e6, color="grey", linestyle="--", linewidth=1, label="learning starts")
     ax.set_xlabel("simulator steps spent planning (millions)")
     ax.set_ylabel("training episode score (env reward units)")
     ax.set_title(f"p-RHEA training on {env_id}")
