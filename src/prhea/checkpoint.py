@@ -94,6 +94,19 @@ def save(path: Path, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> N
     atomic_write_bytes(path, buffer.getvalue())
 
 
+def read_header(path: Path) -> dict[str, Any]:
+    """Only the header of a checkpoint file, unchecked (`load` checks the whole file): what
+    a command reads before deciding how to load it, without reading every array twice."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            header = json.loads(f["header"].tobytes().decode())
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+        raise CheckpointError(f"{path} has no readable header ({exc})") from None
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{path} has a corrupt header (not a table)")
+    return header
+
+
 def load(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Read a checkpoint file or a run directory's; check it against its own header."""
     path = Path(path)

@@ -685,14 +685,14 @@ def _plan_as_trained(args: argparse.Namespace) -> None:
     so: a policy fitted to iCEM over knots is not CMA-ES's per step. H and NG stay the
     play's own (20 and 5 by default, the paper's). A checkpoint file records them in its
     header; the shipped priors are all CMA-ES per step."""
-    from prhea.checkpoint import CheckpointError, load
+    from prhea.checkpoint import CheckpointError, read_header
 
     path = Path(args.checkpoint)
     try:
         if (path / "config.json").is_file():
             trained = json.loads((path / "config.json").read_text())["config"]
         elif path.is_file():  # a training checkpoint's header holds its run's config
-            trained = load(path)[0].get("config") or {}
+            trained = read_header(path).get("config") or {}
         else:
             return
     except (OSError, ValueError, KeyError, TypeError, CheckpointError):
