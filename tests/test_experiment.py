@@ -334,6 +334,15 @@ def test_time_left_expects_an_unplayed_planner_to_use_the_share_its_task_uses(tm
     assert expected[long.key] == pytest.approx(0.25 * 2800)  # per episode: 700 steps
     assert expected[ppo.key] == 10  # PPO plays one env step per step, as bounded
     assert expected[swimmer.key] == bounds[swimmer.key]  # another task: its whole bound
+    # --only h10: the jobs left out still give the share and the speed
+    every = [short, long, ppo, swimmer]
+    selected = TimeLeft([long], tmp_path, every)
+    rows = selected.jobs_files()
+    assert [(job.key, steps) for job, _, steps in rows] == [(long.key, expected[long.key])]
+    assert selected.recorded_speed(rows) == pytest.approx(time_left.recorded_speed())
+    assert selected.seconds(slots=1) == pytest.approx(
+        time_left.work()[1][long.key] / time_left.recorded_speed()
+    )
 
 
 def test_time_left_weighs_ppo_training_by_its_own_wall_time_per_step(tmp_path):

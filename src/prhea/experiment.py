@@ -230,9 +230,10 @@ def grid_status(
     """Where a grid stands, as lines for a person: each job's training steps and episodes,
     and the time left at the speed the jobs' files record (per job, as they ran); `only`
     selects jobs as `run_experiment`'s does."""
-    jobs = select_jobs(jobs_of(grid), only)
+    every = jobs_of(grid)
+    jobs = select_jobs(every, only)
     workers = max(1, min(workers or default_threads(), len(jobs)))
-    time_left = TimeLeft(jobs, out)
+    time_left = TimeLeft(jobs, out, every)
     rows = time_left.jobs_files()  # read once, so that all the lines agree
     _, left = time_left.work(rows)
     speed = time_left.recorded_speed(rows)
@@ -511,7 +512,7 @@ def _run_experiment_locked(
         else:
             pending.append(job)
     try:
-        time_left: TimeLeft | None = TimeLeft(jobs, out)
+        time_left: TimeLeft | None = TimeLeft(jobs, out, jobs_of(grid))
         pending = start_order(pending, time_left.work()[1])
     except Exception:  # a job file it cannot read: the jobs say so themselves, in grid order
         time_left = None

@@ -165,11 +165,15 @@ class TimeLeft:
     seconds a PPO training step has taken in this grid so far, converted into work at the
     planners' recorded speed (`ppo_step_work`)."""
 
-    def __init__(self, jobs: list[Job], out: Path) -> None:
+    def __init__(self, jobs: list[Job], out: Path, grid_jobs: list[Job] | None = None) -> None:
+        """The time left of `jobs`, where they are some of `grid_jobs` (`--only`): the
+        others' files still give the speed and the expected cost of unplayed episodes."""
         self.jobs, self.out = jobs, out
-        self.costs = {job.key: job_cost(job) for job in jobs}
-        self.step_seconds = {job.task: _task_facts(job.task)[2] for job in jobs}
+        self.grid_jobs = grid_jobs if grid_jobs is not None else jobs
+        self.costs = {job.key: job_cost(job) for job in self.grid_jobs}
+        self.step_seconds = {job.task: _task_facts(job.task)[2] for job in self.grid_jobs}
         self._finished: dict[str, JobFiles] = {}
+        self._grid_rows: list[JobRow] = []  # every grid job's, as `jobs_files` last read them
 
     def files(self, job: Job) -> JobFiles:
         if job.key in self._finished:
@@ -209,6 +213,7 @@ class TimeLeft:
         trainings so far (`PPO_STEP_SECONDS` before any), times the planners' recorded
         speed (work per wall second; 1 before they record any), so that a PPO job's time
         left reads at the grid's speed."""
+        rows = self._everything(rows)
         ppo = [files for job, files, _ in rows if job.algo.kind == "ppo" and files.trained]
         steps, wall = sum(f.trained for f in ppo), sum(f.wall_s for f in ppo)
         per_step = wall / steps if steps and wall > 0 else PPO_STEP_SECONDS
@@ -220,19 +225,23 @@ class TimeLeft:
                 wall += files.wall_s
         return per_step * (done / wall if done > 0 and wall > 0 else 1.0)
 
+    def _everything(self, rows: list[JobRow]) -> list[JobRow]:
+        """`rows` widened to every grid job's, where `rows` are the selected jobs'."""
+        return self._grid_rows if self.grid_jobs is not self.jobs else rows
+
     def jobs_files(self) -> list[JobRow]:
         """Each job, its files, and the steps its unplayed episodes are expected to cost."""
-        files = {job.key: self.files(job) for job in self.jobs}
+        files = {job.key: self.files(job) for job in self.grid_jobs}
         played: dict[tuple[str, str], list[int]] = {}
         used: dict[tuple[str, str], list[float]] = {}  # planners': steps / their bound
-        for job in self.jobs:
+        for job in self.grid_jobs:
             key, steps = (job.task, job.algo.name), files[job.key].played
             played.setdefault(key, []).extend(steps)
             if job.algo.kind != "ppo" and steps:
                 bound = self.costs[job.key].episode_bound
                 used.setdefault(key, []).extend(s / bound for s in steps)
         rows = []
-        for job in self.jobs:
+        for job in self.grid_jobs:
             seen, bound = played[(job.task, job.algo.name)], self.costs[job.key].episode_bound
             others = [np.mean(f) for (task, _), f in used.items() if task == job.task]
             if seen:
@@ -242,11 +251,13 @@ class TimeLeft:
             else:
                 per_episode = float(bound)
             rows.append((job, files[job.key], per_episode))
-        return rows
+        self._grid_rows = rows
+        selected = {job.key for job in self.jobs}
+        return [row for row in rows if row[0].key in selected]
 
     def recorded_speed(self, rows: list[JobRow] | None = None) -> float | None:
         """Work per wall second of one job, over all the work the files record."""
-        rows = rows if rows is not None else self.jobs_files()
+        rows = self._everything(rows if rows is not None else self.jobs_files())
         done, _ = self.work(rows)
         wall = sum(files.wall_s for _, files, _ in rows)
         return done / wall if wall > 0 else None
