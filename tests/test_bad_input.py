@@ -352,6 +352,37 @@ def test_ctrl_c_stops_a_command_whenever_it_comes(delay):
     assert stderr.strip().splitlines()[-1].startswith("prhea: interrupted")
 
 
+INTERRUPTED_SETUP = """
+import os, signal, sys
+from prhea import cli
+from prhea.train import Trainer
+create = Trainer.create.__func__
+def interrupted(cls, *args, **kwargs):  # Ctrl-C while the run is set up (JAX compiles)
+    os.kill(os.getpid(), signal.SIGINT)
+    return create(cls, *args, **kwargs)
+Trainer.create = classmethod(interrupted)
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+def test_ctrl_c_while_a_run_is_set_up_stops_before_its_first_cycle(tmp_path):
+    # a KeyboardInterrupt inside JAX's first compilation crashed the exit (a segfault)
+    out = tmp_path / "run"
+    train = ["train", "InvertedPendulum-v5", "--budget", "300", "--out", str(out), "--no-progress"]
+    result = subprocess.run(
+        [sys.executable, "-c", INTERRUPTED_SETUP, *train], capture_output=True, text=True
+    )
+    assert result.returncode == 130, result.stderr
+    assert result.stderr.strip().splitlines()[-1] == (
+        f"prhea: interrupted while setting up the run; {out} has no checkpoint yet: the same "
+        "command starts it afresh"
+    )
+    assert not (out / "checkpoint.npz").exists()
+    again = subprocess.run([sys.executable, "-m", "prhea", *train], capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    assert (out / "checkpoint.npz").exists()
+
+
 @pytest.mark.parametrize(
     ("observation_space", "action_space", "needle"),
     [

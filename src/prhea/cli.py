@@ -912,6 +912,15 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     )
 
 
+@contextlib.contextmanager
+def _held_stops() -> Iterator[list[int]]:
+    """Ctrl-C and SIGTERM are noted, not raised, while the block runs (setting up a run:
+    a KeyboardInterrupt inside JAX's first compilation crashed the exit with a segfault)."""
+    held: list[int] = []
+    with handling(lambda signum, frame: held.append(signum)):
+        yield held
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     import time
 
@@ -923,7 +932,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         cadence = {
             field: getattr(args, dest) for dest, field in _OPTION_FIELDS.items() if dest in given
         }
-        trainer = Trainer.resume(args.resume, args.threads, args.budget, args.learner, cadence)
+        with _held_stops() as held:
+            trainer = Trainer.resume(args.resume, args.threads, args.budget, args.learner, cadence)
     else:
         if args.env_id is None:
             raise UsageError("give ENV_ID, or --resume RUN_DIR")
@@ -937,7 +947,17 @@ def cmd_train(args: argparse.Namespace) -> int:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         name = f"{_file_name(args.env_id)}-prhea-{args.seed}-{stamp}"
         out = args.out or Path("runs") / name
-        trainer = Trainer.create(config, out, args.threads, args.learner)
+        with _held_stops() as held:
+            trainer = Trainer.create(config, out, args.threads, args.learner)
+    if held:  # Ctrl-C or SIGTERM while the run was set up: stop before its first cycle
+        trainer.close()
+        left = (
+            "is as its last checkpoint left it"
+            if args.resume is not None
+            else "has no checkpoint yet: the same command starts it afresh"
+        )
+        _say(f"prhea: interrupted while setting up the run; {trainer.run_dir} {left}")
+        return 130
     budget = trainer.config.total_budget
     bar = _progress(budget, f"train {trainer.config.env_id}", args.no_progress)
     bar.unit, bar.unit_scale = "sim step", True
@@ -1402,10 +1422,9 @@ def _what_was_kept(args: argparse.Namespace) -> str:
     if args.command == "report":
         return "a rerun writes the report again, keeping the videos already rendered"
     if args.command == "train":
-        return (
-            "a run stopped before its first checkpoint saved nothing; one past it resumes "
-            "from its last checkpoint (prhea train --resume RUN_DIR)"
-        )
+        if args.resume is not None:
+            return f"{args.resume} is as its last checkpoint left it"
+        return "no run was started"
     return "what finished is saved, and a rerun resumes"
 
 
