@@ -189,3 +189,21 @@ def test_a_ppo_job_on_a_task_the_zoo_does_not_tune_is_named(tmp_path):
         "prhea: note: RL Baselines3 Zoo has no PPO settings for Pusher-v5; its ppo jobs train "
         "with Stable-Baselines3's defaults (n_steps 2048: budgets round up to it)"
     ]
+
+
+def test_a_ppo_job_trains_on_one_torch_thread_whatever_its_share_of_the_cores(
+    tmp_path, monkeypatch
+):
+    # SB3's numbers differ between thread counts: a grid's PPO result must not depend on
+    # how many jobs were pending when it started (cores / workers threads each)
+    import torch
+
+    from prhea.experiment import Algo, Job
+    from prhea.jobs import KINDS
+
+    asked = []
+    monkeypatch.setattr(torch, "set_num_threads", asked.append)
+    job = Job("InvertedPendulum-v5", Algo("ppo", "ppo", budget={"*": 64}), 0, 1, 10)
+    KINDS["ppo"].train(job, tmp_path, threads=2)
+    assert asked == [1]
+    assert (tmp_path / "train" / FILENAME).exists()

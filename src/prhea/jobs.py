@@ -84,9 +84,8 @@ class PPOKind:
         run_dir = folder / "train"
         if (run_dir / FILENAME).exists():
             return
-        if not train_ppo(
-            job.task, job.seed, job.budget, run_dir, threads, env_kwargs=job.env_kwargs
-        ):
+        # one PyTorch thread whatever `threads` is (`prhea.ppo.PPO_THREADS`)
+        if not train_ppo(job.task, job.seed, job.budget, run_dir, env_kwargs=job.env_kwargs):
             raise JobInterruptedError(f"{job.key}: training stopped; rerun to resume it")
 
     def agent(self, job: Job, folder: Path, threads: int):

@@ -21,6 +21,7 @@ import csv
 import io
 import json
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -117,9 +118,19 @@ def _build(env_id: str, venv, hp: dict[str, Any], seed: int):
             "activation_fn": {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}[policy["activation"]],
             "net_arch": {"pi": [width, width], "vf": [width, width]},
         }
-    return sb3.PPO(
-        "MlpPolicy", venv, seed=seed, device="cpu", verbose=0, policy_kwargs=policy_kwargs, **hp
-    )
+    with warnings.catch_warnings():
+        # the Zoo's InvertedPendulum settings (batch 64 of a 32-step rollout) are its own
+        # choice; SB3 warns of them at every construction, across the progress bar
+        warnings.filterwarnings("ignore", "You have specified a mini-batch size", UserWarning)
+        return sb3.PPO(
+            "MlpPolicy", venv, seed=seed, device="cpu", verbose=0, policy_kwargs=policy_kwargs, **hp
+        )
+
+
+# PyTorch threads of a PPO training: one, so that a grid's results do not depend on how
+# many jobs share the cores (SB3's numbers differ between thread counts). A 20,000-step
+# Hopper-v5 job took 448 s on 2 threads against 50 s on 1 here, beside other jobs.
+PPO_THREADS = 1
 
 
 def train_ppo(
@@ -127,7 +138,6 @@ def train_ppo(
     seed: int,
     budget: int,
     run_dir: Path,
-    threads: int = 1,
     progress: Callable[[int], None] | None = None,
     env_kwargs: dict[str, Any] | None = None,
     overrides: dict[str, Any] | None = None,
@@ -138,13 +148,16 @@ def train_ppo(
 
     Every `checkpoint_every_s` (at the start of a rollout) and when SIGINT or SIGTERM asks
     it to stop, the whole training state goes to `ppo-checkpoint.npz`; a call on a run
-    directory that holds one goes on from it, to the same weights as a run never stopped
-    (same threads). `overrides` replace some of the Zoo's settings (for tests). Returns True
-    once the budget is spent, False when a stop signal ended it first."""
+    directory that holds one goes on from it, to the same weights as a run never stopped.
+    PyTorch runs on one thread (`PPO_THREADS`), whatever the job's share of the cores:
+    its results differ between thread counts, and the Zoo's small networks train several
+    times slower on two threads than on one here. `overrides` replace some of the Zoo's
+    settings (for tests). Returns True once the budget is spent, False when a stop signal
+    ended it first."""
     sb3, torch = _sb3()
     from stable_baselines3.common.callbacks import BaseCallback
 
-    torch.set_num_threads(max(1, threads))
+    torch.set_num_threads(PPO_THREADS)
     hp = {**hyperparameters(env_id), **(overrides or {})}
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
