@@ -624,3 +624,18 @@ def test_status_of_a_finished_training_given_a_larger_budget(tmp_path):
     line, summary = grid_status(grid(3_000_000), tmp_path)
     assert line.startswith("Hopper-v5/p/seed0  started, training 1M/3M steps, episodes 0/2")
     assert line.endswith("left about 3 min") and summary.startswith("0 of 1 job finished")
+
+
+def test_a_ray_jobs_error_names_the_jobs_folder_here_not_its_private_copy(tmp_path):
+    from prhea.checkpoint import CheckpointError
+    from prhea.experiment import _named_here
+
+    private = "/tmp/prhea-job-t7t26f26/train/checkpoint.npz is not an .npz archive"
+    named = _named_here(CheckpointError(private), tmp_path / "Hopper-v5/prhea/seed0")
+    assert isinstance(named, CheckpointError)
+    assert (
+        str(named)
+        == f"{tmp_path}/Hopper-v5/prhea/seed0/train/checkpoint.npz is not an .npz archive"
+    )
+    other = ValueError("no folder in this one")
+    assert _named_here(other, tmp_path) is other

@@ -23,6 +23,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import shutil
 import signal
 import socket
@@ -632,8 +633,12 @@ def _init_ray(ray: Any, address: str) -> None:
     machine's cores, whose workers run at the user's own priority (Ray's default is nice
     15, and beside any other busy process a grid's Ray workers would crawl: seen here, a
     4-job grid that takes a minute did not finish in 10 with 6 processes beside it)."""
+    before = signal.getsignal(signal.SIGTERM)
     if address == "local":
         ray.init(
+            # a new Ray of this machine's own, even where a cluster runs here: without an
+            # address Ray joins it, and refuses num_cpus then
+            address="local",
             num_cpus=default_threads(),
             include_dashboard=False,
             log_to_driver=False,
@@ -641,6 +646,9 @@ def _init_ray(ray: Any, address: str) -> None:
         )
     else:
         ray.init(address=address, log_to_driver=False)
+    if before is not None and threading.current_thread() is threading.main_thread():
+        # Ray's driver puts a crash dump on SIGTERM; the grid's own stop comes back
+        signal.signal(signal.SIGTERM, before)
 
 
 def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
@@ -657,6 +665,18 @@ def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
             "one with `ray start --head`, or give --ray without an address to run on this "
             "machine"
         ) from None
+
+
+def _named_here(error: BaseException, folder: Path) -> BaseException:
+    """`error` of a Ray task, its private copy of the job's folder (`_run_job_portable`)
+    named as the job's folder here, where the user finds the files."""
+    message = re.sub(r"/\S*?prhea-job-[^/\s]+", str(folder), str(error))
+    if message == str(error):
+        return error
+    try:
+        return type(error)(message)
+    except Exception:  # an exception class that takes other arguments
+        return ExperimentError(f"{type(error).__name__}: {message}")
 
 
 def _run_on_ray(
@@ -695,7 +715,8 @@ def _run_on_ray(
                     cause = getattr(exc, "cause", None)
                     if isinstance(cause, JobInterruptedError | KeyboardInterrupt):
                         raise
-                    yield job, cause if isinstance(cause, BaseException) else exc
+                    error = cause if isinstance(cause, BaseException) else exc
+                    yield job, _named_here(error, out / job.key)
                     continue
                 _write_tree(out / job.key, files)
                 yield job, result
