@@ -234,11 +234,32 @@ def test_episode_seed_sets_the_env_seeds_and_may_change_until_an_episode_is_play
     # one that has played an episode keeps the seeds it played with
     (folder / "episodes").mkdir()
     (folder / "episodes" / "episode0.json").write_text("{}")
-    assert changed_jobs(jobs_of(seeded), out) == {"Hopper-v5/r/seed0": ["episode_seed None -> 100"]}
+    assert changed_jobs(jobs_of(seeded), out) == {
+        "Hopper-v5/r/seed0": ["episode_seed 10000 -> 100"]
+    }
+    # the default, given as a number, is no change
+    explicit = load_grid(write(tmp_path, grid + algo + "episode_seed = 10000\n", "c.toml"))
+    assert changed_jobs(jobs_of(explicit)[:1], out) == {}
     # and a grid that leaves it out matches a job.json written before the key existed
     old = {k: v for k, v in default[0].settings().items() if k != "episode_seed"}
     (folder / "job.json").write_text(json.dumps(old))
     assert changed_jobs(default, out) == {}
+
+
+def test_fewer_episodes_keep_the_first_ones_and_more_come_back(tmp_path):
+    # an RHEA H=50 episode takes hours: asking for fewer must not replay those kept
+    grid = "tasks = ['Hopper-v5']\nseeds = [0]\nmax_steps = 3\n"
+    algo = "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 2\ngenerations = 1\n"
+    out = tmp_path / "exp"
+    three = run_experiment(load_grid(write(tmp_path, grid + "episodes = 3\n" + algo)), out, 1)
+    summaries = sorted((out / "Hopper-v5/r/seed0/episodes").glob("episode*.json"))
+    written = [p.stat().st_mtime_ns for p in summaries]
+    (one,) = run_experiment(load_grid(write(tmp_path, grid + "episodes = 1\n" + algo)), out, 1)
+    assert one["episodes"] == three[0]["episodes"][:1]
+    assert one["mean"] == three[0]["episodes"][0]["return"]
+    (again,) = run_experiment(load_grid(write(tmp_path, grid + "episodes = 3\n" + algo)), out, 1)
+    assert again["episodes"] == three[0]["episodes"]
+    assert [p.stat().st_mtime_ns for p in summaries] == written  # none was played again
 
 
 def test_force_on_an_evaluation_change_keeps_the_training(tmp_path):
@@ -254,7 +275,7 @@ def test_force_on_an_evaluation_change_keeps_the_training(tmp_path):
     (folder / "results.json").write_text(json.dumps({"episodes": [{}]}))
     (folder / "job.json").write_text(json.dumps(before.settings()))
     replay = load_grid(write(tmp_path, grid + algo + "episode_seed = 100\nhorizon = 50\n"))
-    with pytest.raises(ExperimentError, match="episode_seed None -> 100, horizon 20 -> 50"):
+    with pytest.raises(ExperimentError, match="episode_seed 10000 -> 100, horizon 20 -> 50"):
         experiment._open_jobs(jobs_of(replay), out, force=False)
     experiment._open_jobs(jobs_of(replay), out, force=True)
     assert (folder / "train" / "checkpoint.npz").read_bytes() == b"a training of hours"

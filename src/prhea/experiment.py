@@ -7,10 +7,11 @@ an interrupted training run is resumed (`prhea.train`), and an interrupted job r
 its unfinished episodes, a long episode from where it stopped. A rerun of an edited grid is
 checked against each job's `job.json`: a job whose settings changed is refused (or, with
 `force`, deleted and run again, or only played again where only its evaluation changed); a
-job given more episodes plays the missing ones, a p-RHEA job given another budget, no less
-than it has trained, trains on to it, and a job that has played no episode yet may change
-its `episode_seed`. Jobs run the most work first, with the machine's cores split between
-the concurrent jobs, and one `prhea experiment` at a time holds an experiment directory.
+job given more episodes plays the missing ones (one given fewer keeps its first ones), a
+p-RHEA job given another budget, no less than it has trained, trains on to it, and a job
+that has played no episode yet may change its `episode_seed`. Jobs run the most work
+first, with the machine's cores split between the concurrent jobs, and one `prhea
+experiment` at a time holds an experiment directory.
 `prhea.timeleft` reads the time left off the jobs' files; Ctrl-C or SIGTERM stops the grid
 and its running jobs cleanly.
 """
@@ -40,7 +41,15 @@ import numpy as np
 
 from prhea.config import PlannerSettingsError
 from prhea.files import atomic_write_bytes, directory_kind
-from prhea.grid import Algo, ExperimentError, Grid, Job, jobs_of, load_grid
+from prhea.grid import (
+    EPISODE_SEED_STRIDE,
+    Algo,
+    ExperimentError,
+    Grid,
+    Job,
+    jobs_of,
+    load_grid,
+)
 from prhea.jobs import KINDS, JobInterruptedError
 from prhea.locks import LOCK_FILE, locked
 from prhea.play import save_trajectory
@@ -101,12 +110,14 @@ def changed_jobs(jobs: list[Job], out: Path) -> dict[str, list[str]]:
             old, new = saved.get(key, SETTING_DEFAULTS.get(key)), wanted.get(key)
             if old == new or (key not in saved and not complete):
                 continue
-            if key == "episodes" and isinstance(old, int) and new > old:
-                continue
+            if key == "episodes" and isinstance(old, int):
+                continue  # more: it plays the missing ones; fewer: it keeps the first ones
             if key == "budget" and _trains_on(job, folder):
                 continue
-            if key == "episode_seed" and not _played_any(folder):
-                continue
+            if key == "episode_seed":
+                old, new = (_first_env_seed(v, job.seed) for v in (old, new))
+                if old == new or not _played_any(folder):
+                    continue  # the default given as a number, or nothing played yet
             if key == "env_files" and key not in saved:
                 continue  # a job.json from before it recorded them: the files are taken as they are
             if key == "env_files":
@@ -117,6 +128,11 @@ def changed_jobs(jobs: list[Job], out: Path) -> dict[str, list[str]]:
         if diffs:
             changed[job.key] = diffs
     return changed
+
+
+def _first_env_seed(episode_seed: int | None, seed: int) -> int:
+    """The env seed of a job's evaluation episode 0 (`Job.env_seed`): None is the default."""
+    return EPISODE_SEED_STRIDE * (seed + 1) if episode_seed is None else int(episode_seed)
 
 
 def _trains_on(job: Job, folder: Path) -> bool:
@@ -214,8 +230,13 @@ def _open_jobs(jobs: list[Job], out: Path, force: bool) -> None:
             shutil.rmtree(folder)
         elif folder.exists():
             results = folder / "results.json"
-            if results.exists() and len(json.loads(results.read_text())["episodes"]) < job.episodes:
-                results.unlink()  # more episodes asked for: the job plays the missing ones
+            if (
+                results.exists()
+                and len(json.loads(results.read_text())["episodes"]) != job.episodes
+            ):
+                # more episodes asked for: the job plays the missing ones; fewer: its results
+                # are written again from the first ones' files
+                results.unlink()
             trained_for = saved_budget(folder)
             if job.algo.kind == "prhea" and trained_for not in (None, job.budget):
                 # another budget: the training goes on to it, and the networks it ends with
