@@ -1,5 +1,6 @@
 """Bad input gets one clear line and exit status 2, never a traceback."""
 
+import json
 import os
 import signal
 import subprocess
@@ -453,3 +454,26 @@ def test_a_users_env_with_python_state_is_one_line(tmp_path):
         "MjData state only, not Python attributes that reset() or step() keep (a step "
         "counter, say)"
     )
+
+
+def test_a_grid_is_refused_in_another_grids_experiment_directory(tmp_path):
+    # its report would show only the new grid's jobs, hiding the other grid's results
+    out = tmp_path / "exp"
+    out.mkdir()
+    (out / "grid.json").write_text(json.dumps({"name": "first"}))
+    grid = tmp_path / "second.toml"
+    grid.write_text(
+        "name = 'second'\ntasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 1\nmax_steps = 2\n"
+        "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 2\ngenerations = 1\n"
+    )
+    command = [sys.executable, "-m", "prhea.cli", "experiment", str(grid), "--out", str(out)]
+    refused = subprocess.run([*command, "--no-progress"], capture_output=True, text=True)
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    (line,) = refused.stderr.strip().splitlines()
+    assert f"{out} holds the experiment 'first', and this grid is 'second'" in line
+    assert not (out / "Hopper-v5").exists()
+    status = subprocess.run([*command, "--status"], capture_output=True, text=True)
+    assert status.returncode == 0, status.stderr
+    forced = subprocess.run([*command, "--force", "--no-progress"], capture_output=True, text=True)
+    assert forced.returncode == 0, forced.stderr
+    assert json.loads((out / "grid.json").read_text())["name"] == "second"

@@ -508,7 +508,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="delete and rerun the jobs whose settings differ from those they ran with "
         "(without it such a grid is refused, naming the jobs and what changed); a p-RHEA or "
         "PPO job whose changes are all to its evaluation (episode_seed, episodes, max_steps, "
-        "horizon, generations) keeps its training and plays its episodes again",
+        "horizon, generations) keeps its training and plays its episodes again; and run a "
+        "grid in a directory that another grid (another name) ran in",
     )
     experiment.add_argument(
         "--status",
@@ -1033,10 +1034,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     check_out(out)
     held = saved_name(out)
     if held not in (None, grid.name):  # the jobs still say whether they match
-        _say(
-            f"prhea: note: {out} holds the experiment {held!r}; this grid, "
-            f"{grid.name!r}, runs there and takes its name"
-        )
+        if not (args.force or args.status):
+            # its report would show only this grid's jobs, hiding the other grid's results
+            raise UsageError(
+                f"{out} holds the experiment {held!r}, and this grid is {grid.name!r}: give "
+                f"it its own --out, name it {held!r} if it is the same experiment, or --force "
+                "to run it there (the report then shows only its jobs)"
+            )
+        _say(f"prhea: note: {out} holds the experiment {held!r}; this grid is {grid.name!r}")
     jobs = select_jobs(jobs_of(grid), tuple(args.only))
     check_planners(jobs, grid.env_kwargs)
     _say_ppo_defaults(jobs)
