@@ -116,6 +116,16 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
         assert sorted((out / "videos").glob("*.mp4")) == sorted(made)
         kept = {p for p in made if p.stat().st_mtime_ns == made[p]}
         assert kept == {out / "videos/Hopper-v5-prhea-h20.mp4"}
+        # a video of an earlier report (a job gone, another grid) goes; a file of one's own stays
+        sources_path = out / "videos" / "sources.json"
+        sources = json.loads(sources_path.read_text())
+        (out / "videos" / "Walker2d-v5-gone.mp4").write_bytes(b"an old report's")
+        sources_path.write_text(json.dumps({**sources, "Walker2d-v5-gone.mp4": "x 320x240"}))
+        (out / "videos" / "mine.mp4").write_bytes(b"not the report's")
+        assert run_cli("report", str(out)).returncode == 0
+        assert not (out / "videos" / "Walker2d-v5-gone.mp4").exists()
+        assert (out / "videos" / "mine.mp4").exists()
+        assert json.loads(sources_path.read_text()) == sources
 
 
 @pytest.mark.parametrize(

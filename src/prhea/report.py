@@ -17,6 +17,7 @@ from prhea.config import default_budget
 from prhea.experiment import duration_text, saved_budget, training_progress
 from prhea.files import atomic_write_bytes, save_png
 from prhea.grid import PPO_BUDGET, Grid, grid_from_json, jobs_of
+from prhea.sim.userenv import resolve_env_kwargs
 
 # The paper's numbers (its -v2 tasks, Tables I and II), for reference beside ours. The
 # paper's PPO2 is OpenAI Baselines' published result at 1M env steps; prhea's PPO column is
@@ -727,7 +728,13 @@ def videos(
         sources.pop(target.name, None)
         with np.load(path, allow_pickle=False) as f:
             actions, seed = f["actions"], int(f["seed"])
-        env = gym.make(r["task"], render_mode="rgb_array", width=size[0], height=size[1])
+        env = gym.make(  # the job's env (its model file, frame skip)
+            r["task"],
+            render_mode="rgb_array",
+            width=size[0],
+            height=size[1],
+            **resolve_env_kwargs(r.get("env_kwargs") or {}),
+        )
         env.reset(seed=seed)
         recorder = VideoRecorder(env, target)
         ok = False
@@ -808,7 +815,38 @@ def write_report(
         from prhea.play import NoRenderingError
 
         try:
-            written += videos(experiment, results, out / "videos", progress=progress)
+            made = videos(experiment, results, out / "videos", progress=progress)
+            written += made
+            _remove_stale_videos(out / "videos", made)
         except NoRenderingError as exc:
             print(f"prhea: videos skipped: {exc}", file=sys.stderr)
+    for name in FIGURES:  # a figure of an earlier report that this one did not draw
+        if out / name not in written:
+            (out / name).unlink(missing_ok=True)
     return written
+
+
+# The figures a report may draw; one that a report into the same folder does not draw
+# (no p-RHEA job, say) is removed, so that no file there describes another experiment
+FIGURES = ("scores.png", "budget.png", "curves.png", "reward_trace.png")
+
+
+def _remove_stale_videos(folder: Path, made: list[Path]) -> None:
+    """Remove the videos that an earlier report rendered into `folder` (those its
+    `VIDEO_SOURCES` lists) and this one did not: a job or algorithm gone, or another
+    experiment's report in the same folder."""
+    sources_path = folder / VIDEO_SOURCES
+    try:
+        sources = json.loads(sources_path.read_text())
+    except (OSError, ValueError):
+        return
+    if not isinstance(sources, dict):
+        return
+    kept = {path.name for path in made}
+    stale = [name for name in sources if name not in kept]
+    for name in stale:
+        if Path(name).name == name:  # a file of the folder, never a path elsewhere
+            (folder / name).unlink(missing_ok=True)
+        del sources[name]
+    if stale:
+        atomic_write_bytes(sources_path, json.dumps(sources, indent=1, sort_keys=True).encode())
