@@ -560,9 +560,13 @@ def build_parser() -> argparse.ArgumentParser:
         "episodes of all seeds; per task every algorithm with its simulator steps per executed "
         "action, best first; and the jobs' time), scores.png (the same as bars), budget.png "
         "(return against simulator steps per executed action), "
-        "curves.png (Figure 2: training curves), reward_trace.png (Figure 3: rewards over "
-        "one episode) and videos/ (one MP4 per task and algorithm, replayed from the saved "
-        "actions and rendered offscreen; MUJOCO_GL defaults to egl).",
+        "summary.csv (a row per task and algorithm: mean, std, episodes, seeds, steps per "
+        "action), curves.png (Figure 2: p-RHEA's training curves, drawn where p-RHEA jobs "
+        "trained), reward_trace.png (Figure 3: rewards over one episode) and videos/ (one MP4 "
+        "per task and algorithm, replayed from the saved actions and rendered offscreen; "
+        "MUJOCO_GL defaults to egl; a rerun keeps the videos whose trajectory is unchanged, "
+        "as videos/sources.json records). Figures and videos of an earlier report into the "
+        "same folder that this one does not make are removed.",
     )
     report.add_argument("experiment", type=Path, help="an experiment directory")
     report.add_argument(
