@@ -138,6 +138,15 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
             "unknown environment",
         ),
         ("tasks = ['Hopper-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='sac'", "rhea, prhea, ppo"),
+        (
+            "tasks = ['Hopper-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='prhea'\nbudget = 1e6",
+            "got 1000000.0 (TOML reads 1e6 as a float: write 1_000_000)",
+        ),
+        (
+            "tasks = ['Hopper-v5']\nseeds = [0]\nepisodes = { 'Hopper-v5' = 3 }\n[[algos]]\n"
+            "name='a'\nalgo='rhea'",
+            "tables per task are for the [[algos]] tables' episodes",
+        ),
         ("tasks = ['Hopper-v5']\nseeds = [0, 0]\n[[algos]]\nname='a'\nalgo='rhea'", "seed listed"),
         (
             "tasks = ['Hopper-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='rhea'\n"

@@ -1330,6 +1330,10 @@ def _main(argv: list[str] | None, interrupts: list[int]) -> int:
     }
     try:
         return commands[args.command](args)
+    except BrokenPipeError:  # `prhea ... | head`: the reader has all it wanted
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # as a shell reports a command stopped by SIGPIPE
     except (
         UnsupportedEnvError,
         UsageError,

@@ -278,6 +278,16 @@ class _Reader:
         return self.check_int(key, self.table[key], minimum, maximum)
 
     def check_int(self, key: str, value: Any, minimum: int, maximum: int | None = None) -> int:
+        if isinstance(value, float) and value.is_integer():  # TOML reads 1e6 as a float
+            raise self.error(
+                f"{key} must be an integer, got {value!r} (TOML reads 1e6 as a float: write "
+                f"{int(value):_})"
+            )
+        if isinstance(value, dict) and key in ("episodes", "max_steps", "seeds"):
+            raise self.error(
+                f"{key} must be an integer, got a table: tables per task are for the "
+                f"[[algos]] tables' {key}"
+            )
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(f"{key} must be an integer, got {value!r}")
         if value < minimum or (maximum is not None and value > maximum):
