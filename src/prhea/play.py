@@ -254,16 +254,15 @@ def tracking_camera(model: mujoco.MjModel) -> int:
 
 
 def moving_root(model: mujoco.MjModel) -> int:
-    """The root body of a robot that moves about (its body has a free joint, or two or more
-    joints of its own, as a planar walker's rootx and rootz), or -1 for none: a fixed base,
-    or a cart on its one slider, which a still camera shows best."""
+    """The root body of a robot that moves about (a body with a free or a sliding joint: a
+    walker, a planar walker's rootx, a cart on its rail), or -1 for none (a fixed base,
+    whose hinges a still camera shows best)."""
     import mujoco
 
+    moving = {int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_SLIDE)}
     for joint in range(model.njnt):
-        body = int(model.jnt_bodyid[joint])
-        free = int(model.jnt_type[joint]) == int(mujoco.mjtJoint.mjJNT_FREE)
-        if free or int(model.body_jntnum[body]) >= 2:
-            return int(model.body_rootid[body])
+        if int(model.jnt_type[joint]) in moving:
+            return int(model.body_rootid[int(model.jnt_bodyid[joint])])
     return -1
 
 
@@ -272,8 +271,8 @@ class VideoRecorder:
 
     Where the model has a camera that follows the robot, the frames come from it:
     Gymnasium's default free camera stays where the episode started, and a Hopper leaves its
-    view within a few seconds. A model without one whose robot moves about is filmed by the
-    free camera tracking the robot's root body (`mjCAMERA_TRACKING`)."""
+    view within a few seconds. A model without one whose robot moves about (InvertedPendulum's
+    cart) is filmed by the free camera tracking the robot's root body (`mjCAMERA_TRACKING`)."""
 
     def __init__(self, env: gym.Env, path: Path) -> None:
         import imageio.v2 as imageio
