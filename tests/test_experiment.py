@@ -427,10 +427,10 @@ def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
     # RHEA H=20: mean +- std over both seeds' episodes, beside Table I's 285 +- 14
     assert "| 315.0 +- 11.2 (2 seeds, 4 episodes) | 285 +- 14 |" in row
     # RHEA H=50 over 15-step episodes is not the paper's setting
-    assert "| not in this grid | 439 +- 82 |" in row
+    assert "| not the paper's settings (this grid's rhea-short) | 439 +- 82 |" in row
     row = next(line for line in table_2.splitlines() if line.startswith("| Hopper-v5"))
     # p-RHEA with NG=2 is not the paper's setting either
-    assert row.endswith("| not in this grid | 2795 +- 727 |")
+    assert row.endswith("| not the paper's settings (this grid's prhea-ng2) | 2795 +- 727 |")
     assert "| not in this grid | 2316 +- 796 |" in row  # no PPO job in this grid
     assert "| 1000.0 +- 0.0 (1 seed, 1 episode) | - |" in ours
     assert "| 20.0 +- 0.0 (1 seed, 1 episode) | - |" in ours
@@ -452,7 +452,8 @@ def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
     text = tables([*results, ppo, short, mppi], unfinished=[waiting])
     row = next(line for line in text.split("## ")[2].splitlines() if line.startswith("| Hop"))
     assert (
-        "| not in this grid | 439 +- 82 | 2400.0 +- 0.0 (1 seed, 1 episode) | 2316 +- 796 |" in row
+        "| not the paper's settings (this grid's rhea-short, mppi) | 439 +- 82 | 2400.0 +- 0.0 "
+        "(1 seed, 1 episode) | 2316 +- 796 |" in row
     )
     assert "2100.0 +- 100.0 (1 seed, 2 episodes); 1 more job not finished | 2795 +- 727 |" in row
     assert "Hopper-v5 2410 +- 10" in text  # the Zoo's published PPO figure beside ours
@@ -462,7 +463,7 @@ def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
     # the paper's settings on another model (an xml_file, ...) are not the paper's task
     own = dict(result("rhea-h50", "rhea", 50, 50, 0, [900.0]), env_kwargs={"xml_file": "x"})
     text = tables([*results, own])
-    assert "| not in this grid | 439 +- 82 |" in text
+    assert "| not the paper's settings (this grid's rhea-short, rhea-h50) | 439 +- 82 |" in text
     assert "| 900.0 +- 0.0 (1 seed, 1 episode) | - |" in text.split("## ")[3]
 
 

@@ -185,6 +185,18 @@ def _cell(runs: list[dict]) -> str:
     )
 
 
+def _other_settings(jobs: list[dict], task: str, column: str) -> list[str]:
+    """The algorithms of `jobs` on `task` of the kind of the paper's `column` but with other
+    settings (RHEA at H = 5, PPO at another budget, ...)."""
+    kinds = {col: kind for (kind, _, _), col in PAPER_SETTINGS.items()} | {"PPO2": "ppo"}
+    algos = [
+        j["algo"]
+        for j in jobs
+        if j["task"] == task and j["kind"] == kinds.get(column) and paper_column(j) is None
+    ]
+    return list(dict.fromkeys(algos))
+
+
 def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("s" if n != 1 else "")
 
@@ -242,6 +254,8 @@ def tables(
                 algo = column_algo.get(column)
                 runs = _runs(results, task, algo)
                 ours = cell(task, algo)
+                if algo is None and (others := _other_settings(results + unfinished, task, column)):
+                    ours = f"not the paper's settings (this grid's {', '.join(others)})"
                 trained, paper = budgets.get((task, algo), []), default_budget(task)
                 if runs and trained and trained != [paper]:
                     ours += f"; trained {_millions(trained)} steps, the paper {_millions([paper])}"
