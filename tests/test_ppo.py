@@ -206,4 +206,12 @@ def test_a_ppo_job_trains_on_one_torch_thread_whatever_its_share_of_the_cores(
     job = Job("InvertedPendulum-v5", Algo("ppo", "ppo", budget={"*": 64}), 0, 1, 10)
     KINDS["ppo"].train(job, tmp_path, threads=2)
     assert asked == [1]
-    assert (tmp_path / "train" / FILENAME).exists()
+    # the weights record the training's wall time: the report's job time counts it whole,
+    # not only to the last finished training episode
+    from prhea.checkpoint import read_header
+    from prhea.report import _training_wall
+
+    wall = read_header(tmp_path / "train" / FILENAME)["wall_s"]
+    rows = read_progress(tmp_path / "train" / "progress.csv")
+    assert wall >= float(rows[-1]["wall_s"]) > 0
+    assert _training_wall(tmp_path / "train") == wall

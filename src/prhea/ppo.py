@@ -217,7 +217,8 @@ def train_ppo(
             )
         if state["stopped"]:
             return False
-        save_ppo(run_dir / FILENAME, env_id, model, venv, hp, seed, config["env_kwargs"])
+        wall = round(time.perf_counter() - started, 3)
+        save_ppo(run_dir / FILENAME, env_id, model, venv, hp, seed, config["env_kwargs"], wall)
         (run_dir / CHECKPOINT).unlink(missing_ok=True)
         return True
     finally:
@@ -417,8 +418,10 @@ def save_ppo(
     hp: dict[str, Any],
     seed: int,
     env_kwargs: dict[str, Any] | None = None,
+    wall_s: float | None = None,
 ) -> None:
-    """The policy's tensors and the observation statistics, npz + JSON, no pickle."""
+    """The policy's tensors and the observation statistics, npz + JSON, no pickle;
+    `wall_s`: the training's wall seconds, resumes included (the report's job time)."""
     arrays = {f"policy/{k}": v.detach().cpu().numpy() for k, v in model.policy.state_dict().items()}
     arrays["obs_rms/mean"] = np.asarray(venv.obs_rms.mean, dtype=np.float64)
     arrays["obs_rms/var"] = np.asarray(venv.obs_rms.var, dtype=np.float64)
@@ -431,6 +434,7 @@ def save_ppo(
         "epsilon": float(venv.epsilon),
         "timesteps": int(model.num_timesteps),
         "env_kwargs": dict(env_kwargs or {}),
+        "wall_s": wall_s,
     }
     buffer = io.BytesIO()
     np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)

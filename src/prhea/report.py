@@ -471,9 +471,26 @@ def _settings(algo: str, result: dict) -> str:
 def job_time(experiment: Path, results: list[dict]) -> tuple[float, float]:
     """Seconds the finished jobs spent training (each run's last progress row, summed over
     resumes) and playing their evaluation episodes, summed over the jobs."""
-    training = sum(training_progress(_run_dir(experiment, r) / "train")[1] for r in results)
+    training = sum(_training_wall(_run_dir(experiment, r) / "train") for r in results)
     playing = sum(e.get("wall_s", 0.0) for r in results for e in r["episodes"])
     return training, playing
+
+
+def _training_wall(run_dir: Path) -> float:
+    """A training's wall seconds: what PPO's weights record (its last progress row is its
+    last finished training episode, before the rollouts and updates after it), else the
+    last progress row's (p-RHEA's rows end where the training does)."""
+    from prhea.checkpoint import CheckpointError, read_header
+    from prhea.ppo import FILENAME
+
+    if (run_dir / FILENAME).is_file():
+        try:
+            wall = read_header(run_dir / FILENAME).get("wall_s")
+        except CheckpointError:
+            wall = None
+        if isinstance(wall, int | float):
+            return float(wall)
+    return training_progress(run_dir)[1]
 
 
 def job_time_table(
