@@ -364,6 +364,39 @@ def test_time_left_expects_an_unplayed_planner_to_use_the_share_its_task_uses(tm
     )
 
 
+def test_status_and_time_left_count_an_episode_under_way(tmp_path):
+    # an RHEA H=50 Humanoid episode runs for hours, saving a partial file as it goes
+    from prhea.experiment import Algo, Job, TimeLeft, grid_status
+    from prhea.grid import Grid
+
+    algo = Algo("r", "rhea", horizon=5, generations=2)
+    job = Job("Hopper-v5", algo, 0, 2, 10)  # bound: 10 x 2 x 12 x 5 = 1200 steps
+    episodes = tmp_path / job.key / "episodes"
+    episodes.mkdir(parents=True)
+
+    def partial(steps, sim_steps):
+        header = json.dumps({"seed": 10000, "sim_steps": sim_steps, "wall_s": 5.0}).encode()
+        np.savez(
+            episodes / "episode0.partial.npz",
+            header=np.frombuffer(header, np.uint8),
+            rewards=np.ones(steps),
+            actions=np.zeros((steps, 3)),
+        )
+
+    partial(4, 480)
+    time_left = TimeLeft([job], tmp_path)
+    ((_, files, per_episode),) = time_left.jobs_files()
+    assert files.started and not files.finished and files.partial == (4, 480, 4.0)
+    assert per_episode == 1200  # nothing finished: the whole bound
+    w = time_left.step_seconds["Hopper-v5"]
+    done, left = time_left.work()
+    assert done == pytest.approx(480 * w)  # the partial's steps are done work
+    assert left[job.key] == pytest.approx((1200 - 480 + 1200) * w)
+    grid = Grid("g", ("Hopper-v5",), (algo,), (0,), 2, 10)
+    (line, _) = grid_status(grid, tmp_path)
+    assert "started, episodes 0/2, episode 1 at step 4 (4.0 so far)" in line
+
+
 def test_time_left_weighs_ppo_training_by_its_own_wall_time_per_step(tmp_path):
     from prhea.experiment import Algo, Job, TimeLeft
     from prhea.timeleft import PPO_STEP_SECONDS

@@ -280,6 +280,9 @@ def grid_status(
             trained = min(files.trained, cost.training)
             parts.append(f"training {trained / 1e6:.3g}M/{cost.training / 1e6:.3g}M steps")
         parts.append(f"episodes {len(files.played)}/{cost.episodes}")
+        if files.partial is not None and not files.finished:
+            steps, _, so_far = files.partial
+            parts.append(f"episode {len(files.played) + 1} at step {steps} ({so_far:.1f} so far)")
         if not files.finished:
             parts.append(f"left {about} {duration_text(left[job.key] / speed)}")
         lines.append(f"{job.key:<{width}}  " + ", ".join(parts))

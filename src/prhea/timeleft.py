@@ -44,6 +44,8 @@ class JobFiles:
     trained: int
     played: tuple[int, ...]
     wall_s: float
+    # the episode under way, as its partial file saved it: (steps, simulator steps, return)
+    partial: tuple[int, int, float] | None = None
 
 
 @functools.cache
@@ -104,15 +106,38 @@ def read_job_files(folder: Path) -> JobFiles:
     else:
         paths = sorted((folder / "episodes").glob("episode*.json"))
         episodes = [json.loads(path.read_text()) for path in paths]
-    if episodes:  # evaluation starts once training is over, after its last progress row
+    partial, partial_s = None if results.exists() else _partial_episode(folder), 0.0
+    if partial is not None:
+        partial, partial_s = partial
+    if episodes or partial:  # evaluation starts once training is over, after its last row
         trained = max(trained, saved_budget(folder) or 0)
     return JobFiles(
-        (folder / "train" / "config.json").exists() or bool(episodes) or results.exists(),
+        (folder / "train" / "config.json").exists()
+        or bool(episodes)
+        or partial is not None
+        or results.exists(),
         results.exists(),
         trained,
         tuple(int(e["sim_steps"]) for e in episodes),
-        training_s + sum(float(e.get("wall_s", 0.0)) for e in episodes),
+        training_s + sum(float(e.get("wall_s", 0.0)) for e in episodes) + partial_s,
+        partial,
     )
+
+
+def _partial_episode(folder: Path) -> tuple[tuple[int, int, float], float] | None:
+    """((steps, simulator steps, return so far), wall seconds) of the episode that a job's
+    partial file holds (a long evaluation episode saves one as it goes), or None."""
+    paths = sorted((folder / "episodes").glob("episode*.partial.npz"))
+    if not paths:
+        return None
+    try:
+        with np.load(paths[-1], allow_pickle=False) as f:
+            header = json.loads(f["header"].tobytes().decode())
+            rewards = f["rewards"]
+        progress = (len(rewards), int(header["sim_steps"]), float(rewards.sum()))
+        return progress, float(header["wall_s"])
+    except (OSError, ValueError, KeyError, TypeError):  # being replaced, or cut short
+        return None
 
 
 def training_progress(run_dir: Path) -> tuple[int, float]:
@@ -199,12 +224,19 @@ class TimeLeft:
             cost, weight = self.costs[job.key], self.step_seconds[job.task]
             train_weight = ppo if job.algo.kind == "ppo" else weight
             trained = min(files.trained, cost.training)
-            done += train_weight * trained + weight * sum(files.played)
+            under_way = files.partial[1] if files.partial else 0  # the partial episode's steps
+            done += train_weight * trained + weight * (sum(files.played) + under_way)
             episodes_left = max(0, cost.episodes - len(files.played))
+            playing = episodes_left * per_episode
+            if under_way and episodes_left:
+                # the episode under way: what is left of its expected cost, or, once it has
+                # outlived that, of its bound (it may play to its time limit)
+                expected = per_episode if under_way < per_episode else cost.episode_bound
+                playing += max(0.0, expected - under_way) - per_episode
             left[job.key] = (
                 0.0
                 if files.finished
-                else train_weight * (cost.training - trained) + weight * episodes_left * per_episode
+                else train_weight * (cost.training - trained) + weight * playing
             )
         return done, left
 
@@ -221,7 +253,8 @@ class TimeLeft:
         for job, files, _ in rows:
             if job.algo.kind != "ppo":
                 trained = min(files.trained, self.costs[job.key].training)
-                done += self.step_seconds[job.task] * (trained + sum(files.played))
+                under_way = files.partial[1] if files.partial else 0
+                done += self.step_seconds[job.task] * (trained + sum(files.played) + under_way)
                 wall += files.wall_s
         return per_step * (done / wall if done > 0 and wall > 0 else 1.0)
 
