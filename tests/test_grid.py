@@ -183,7 +183,9 @@ def test_jobs_start_by_priority_per_task_then_most_work_left(tmp_path):
 
 
 def test_an_edited_grid_is_refused_and_force_reruns_the_changed_jobs(tmp_path):
-    grid = HEAD + "episodes = 1\nmax_steps = 3\n[[algos]]\nname = 'r'\nalgo = 'rhea'\n"
+    # one grid, edited (a copy under another file name keeps its name)
+    grid = "name = 'g'\n" + HEAD
+    grid += "episodes = 1\nmax_steps = 3\n[[algos]]\nname = 'r'\nalgo = 'rhea'\n"
     first = write(tmp_path, grid + "horizon = 3\ngenerations = 1\n", "a.toml")
     out = tmp_path / "exp"
     run_experiment(load_grid(first), out, workers=1)
