@@ -528,7 +528,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers",
         type=_at_least(1, MAX_THREADS),
         default=None,
-        help="jobs at a time (default: one per core)",
+        help="jobs at a time (default: one per core); each job gets this machine's cores / "
+        "WORKERS threads (with --ray ADDRESS, each task asks the cluster for that many CPUs: "
+        "choose WORKERS so that a task fits a node)",
     )
     experiment.add_argument(
         "--ray",
@@ -536,8 +538,10 @@ def build_parser() -> argparse.ArgumentParser:
         const="local",
         default=None,
         metavar="ADDRESS",
-        help="run the jobs as Ray tasks: on the cluster at ADDRESS, or on a Ray started here "
-        "when no address is given (pip install 'prhea[ray]')",
+        help="run the jobs as Ray tasks: on the cluster at ADDRESS (HOST:PORT of a `ray start "
+        "--head`, ray://HOST:PORT, or auto), or on a Ray of its own started here when no "
+        "address is given (pip install 'prhea[ray]'); a stop loses the running tasks' work, "
+        "as their files come back only when they finish",
     )
     experiment.add_argument(
         "--only",
