@@ -135,7 +135,7 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
         ("tasks = ['Hopper-v5']\nseeds = [0]", "needs at least one [[algos]] table"),
         (
             "tasks = ['Nope-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='rhea'",
-            "unknown environment",
+            "grid.toml: tasks: unknown environment 'Nope-v5'",
         ),
         ("tasks = ['Hopper-v5']\nseeds = [0]\n[[algos]]\nname='a'\nalgo='sac'", "rhea, prhea, ppo"),
         (

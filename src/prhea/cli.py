@@ -1036,8 +1036,13 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.status and (args.force or args.ray is not None):
         raise UsageError(f"--status runs nothing: drop {'--force' if args.force else '--ray'}")
     grid = load_grid(args.grid)
+    from prhea.sim.mujoco import UnsupportedEnvError
+
     for task in grid.tasks:  # bad ids fail here, first
-        make_env(task, **grid.env_kwargs.get(task, {})).close()
+        try:
+            make_env(task, **grid.env_kwargs.get(task, {})).close()
+        except UnsupportedEnvError as exc:
+            raise UsageError(f"grid {args.grid}: tasks: {exc}") from None
     out = args.out or Path("experiments") / grid.name
     check_out(out)
     held = saved_name(out)

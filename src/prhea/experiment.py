@@ -669,7 +669,17 @@ def _init_ray(ray: Any, address: str) -> None:
             _system_config={"worker_niceness": 0},
         )
     else:
-        ray.init(address=address, log_to_driver=False)
+        try:
+            ray.init(address=address, log_to_driver=False)
+        except ConnectionError as exc:  # "auto" with no cluster here, among others
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            if "Could not find any running Ray instance" in reason:
+                reason = "none runs here"  # Ray's text names options of its own CLI
+            raise ExperimentError(
+                f"--ray {address}: no Ray cluster to join ({reason}); start one with `ray "
+                "start --head`, or give --ray without an address to run on a Ray of this "
+                "machine's own"
+            ) from None
     if before is not None and threading.current_thread() is threading.main_thread():
         # Ray's driver puts a crash dump on SIGTERM; the grid's own stop comes back
         signal.signal(signal.SIGTERM, before)
