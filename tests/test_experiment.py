@@ -58,6 +58,8 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     assert "285 +- 14" in table  # the paper's RHEA H=20 number, in Table I
     assert "p-RHEA trained for Hopper-v5 (prhea-h20) 0.03M simulator steps" in table
     assert "Job time, summed over the 4 finished jobs" in table
+    # 30,000 steps end long before replay_start: the report says the networks never learned
+    assert "Never learned: Hopper-v5/prhea-h20/seed0, Hopper-v5/prhea-h20/seed1." in table
     job_time = table.split("## Job time")[1].splitlines()
     row = next(line for line in job_time if line.startswith("| Hopper-v5 |"))
     assert row.count(", 2 jobs") == 2 and "training), 2 jobs" in row  # p-RHEA trained

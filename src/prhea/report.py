@@ -555,6 +555,22 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def never_learned(experiment: Path, results: list[dict]) -> list[str]:
+    """The p-RHEA jobs of `results` whose training made no update (no progress row records
+    a loss: the budget ran out before replay_start samples), as TASK/ALGO/seedN."""
+    from prhea.train import learning_start
+
+    unlearned = []
+    for r in results:
+        progress = _run_dir(experiment, r) / "train" / "progress.csv"
+        if r.get("kind") != "prhea" or not progress.exists():
+            continue
+        with progress.open() as f:
+            if learning_start(list(csv.DictReader(f))) is None:
+                unlearned.append(_key(r))
+    return unlearned
+
+
 def _run_dir(experiment: Path, result: dict) -> Path:
     return experiment / result["task"] / result["algo"] / f"seed{result['seed']}"
 
@@ -830,6 +846,12 @@ def write_report(
     text += "\n![Return against simulator steps per executed action](budget.png)\n"
     text += "\n" + job_time_table(experiment, results, order)
     text += "\n" + cost
+    unlearned = never_learned(experiment, results)
+    if unlearned:
+        text += (
+            f"\nNever learned: {', '.join(unlearned)}. Their trainings ended before the replay "
+            "buffer held replay_start samples, so they played with their initial networks.\n"
+        )
     atomic_write_bytes(written[0], text.encode())
     atomic_write_bytes(out / "summary.csv", summary_csv(results).encode())
     written.append(out / "summary.csv")
