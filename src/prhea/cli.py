@@ -1458,7 +1458,7 @@ def _quiet_mujoco_warnings() -> None:
     Gymnasium's own model files, which is not the user's to act on."""
     import mujoco
 
-    from prhea.sim.mujoco import asset_deprecation
+    from prhea.sim.userenv import asset_deprecation
 
     seen: set[str] = set()
 

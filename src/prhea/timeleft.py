@@ -7,6 +7,7 @@ its progress bar and `--status`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -194,8 +195,15 @@ class TimeLeft:
         """The time left of `jobs`, where they are some of `grid_jobs` (`--only`): the
         others' files still give the speed and the expected cost of unplayed episodes."""
         self.jobs, self.out = jobs, out
-        self.grid_jobs = grid_jobs if grid_jobs is not None else jobs
-        self.costs = {job.key: job_cost(job) for job in self.grid_jobs}
+        self.costs = {job.key: job_cost(job) for job in jobs}
+        if grid_jobs is None:
+            self.grid_jobs = jobs
+        else:  # the others only inform: one whose planner cannot be built is left out
+            for job in grid_jobs:
+                if job.key not in self.costs:
+                    with contextlib.suppress(Exception):
+                        self.costs[job.key] = job_cost(job)
+            self.grid_jobs = [job for job in grid_jobs if job.key in self.costs]
         self.step_seconds = {job.task: _task_facts(job.task)[2] for job in self.grid_jobs}
         self._finished: dict[str, JobFiles] = {}
         self._grid_rows: list[JobRow] = []  # every grid job's, as `jobs_files` last read them

@@ -34,7 +34,7 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
 from prhea.mlp import GaussianMLPPolicy
 from prhea.sim.tasks import PAPER_TASKS, Field, Record, Task
-from prhea.sim.userenv import resolve_env_kwargs, unplannable
+from prhea.sim.userenv import asset_deprecation, compiling, resolve_env_kwargs, unplannable
 
 FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
 MAX_THREADS = 256  # the native kernel's limit
@@ -44,17 +44,6 @@ MJ_MAXVAL = 1e10  # MuJoCo's mjMAXVAL: larger qpos/qvel/qacc values make it rese
 class MuJoCoWarning(RuntimeWarning):
     """A warning of MuJoCo's, e.g. a diverged state that the planner simulated (and will
     not pick)."""
-
-
-# Set while `make_env` compiles one of Gymnasium's own models (no xml_file given): a
-# deprecation in Gymnasium's XML (humanoid.xml's settotalmass) is not the user's to act on.
-_making_gymnasium_asset = False
-
-
-def asset_deprecation(message: str) -> bool:
-    """Whether `message` is a MuJoCo deprecation warning about one of Gymnasium's own model
-    files, compiled by `make_env`: MuJoCo's warning handlers of prhea drop it."""
-    return _making_gymnasium_asset and "deprecated" in message
 
 
 def _warn(message: str) -> None:
@@ -84,14 +73,9 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     kwargs = resolve_env_kwargs(kwargs)
     # Gymnasium's own warnings (e.g. "out of date") are passed on only if the env is made:
     # a failure gets one line.
-    global _making_gymnasium_asset
-    spec = gym.spec(env_id) if env_id in gym.registry else None
-    entry = spec.entry_point if spec is not None and isinstance(spec.entry_point, str) else ""
-    own_asset = entry.startswith("gymnasium.envs.mujoco") and "xml_file" not in kwargs
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True) as caught, compiling(env_id, kwargs):
         warnings.simplefilter("always")
         try:
-            _making_gymnasium_asset = own_asset
             env = gym.make(env_id, **kwargs)
         except (gym.error.Error, ImportError) as exc:
             message = " ".join(str(exc).split())
@@ -104,8 +88,6 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
             given = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
             message = " ".join(f"{type(exc).__name__}: {exc}".split())
             raise UnsupportedEnvError(f"cannot make {env_id} with {given} ({message})") from None
-        finally:
-            _making_gymnasium_asset = False
     for warning in caught:
         warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
     if not isinstance(env.unwrapped, MujocoEnv):

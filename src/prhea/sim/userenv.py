@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +47,33 @@ def env_files(kwargs: dict[str, Any]) -> dict[str, str]:
             except OSError:
                 files[key] = "missing"
     return files
+
+
+# Set while `make_env` compiles one of Gymnasium's own models (no xml_file given): a
+# deprecation in Gymnasium's XML (half_cheetah.xml's settotalmass) is not the user's to act on.
+_compiling_gymnasium_asset = False
+
+
+@contextmanager
+def compiling(env_id: str, kwargs: dict[str, Any]) -> Iterator[None]:
+    """While active, `env_id` (made with `kwargs`) is being made: `asset_deprecation` then
+    knows whether its model file is one of Gymnasium's own."""
+    global _compiling_gymnasium_asset
+    spec = gym.spec(env_id) if env_id in gym.registry else None
+    entry = spec.entry_point if spec is not None and isinstance(spec.entry_point, str) else ""
+    _compiling_gymnasium_asset = entry.startswith("gymnasium.envs.mujoco") and (
+        "xml_file" not in kwargs
+    )
+    try:
+        yield
+    finally:
+        _compiling_gymnasium_asset = False
+
+
+def asset_deprecation(message: str) -> bool:
+    """Whether `message` is a MuJoCo deprecation warning about one of Gymnasium's own model
+    files, compiled by `make_env`: MuJoCo's warning handlers of prhea drop it."""
+    return _compiling_gymnasium_asset and "deprecated" in message
 
 
 def unplannable(env: gym.Env, env_id: str, kwargs: dict[str, Any]) -> str | None:
