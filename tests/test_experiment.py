@@ -467,8 +467,12 @@ def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
     # p-RHEA with NG=2 is not the paper's setting either
     assert row.endswith("| not the paper's settings (this grid's prhea-ng2) | 2795 +- 727 |")
     assert "| not in this grid | 2316 +- 796 |" in row  # no PPO job in this grid
-    assert "| 1000.0 +- 0.0 (1 seed, 1 episode) | - |" in ours
-    assert "| 20.0 +- 0.0 (1 seed, 1 episode) | - |" in ours
+    # the paper's number beside an algorithm with its settings only
+    assert "| task | rhea-h20 | paper | rhea-short | prhea-ng2 |" in ours
+    assert (
+        "| Hopper-v5 | 315.0 +- 11.2 (2 seeds, 4 episodes) | 285 +- 14 | 20.0 +- 0.0 (1 seed, "
+        "1 episode) | 1000.0 +- 0.0 (1 seed, 1 episode) |"
+    ) in ours
     # p-RHEA with the paper's settings, trained for less than the paper's 10M
     results.append(result("prhea-h20", "prhea", 20, 5, 0, [2000.0, 2200.0]))
     text = tables(results, {("Hopper-v5", "prhea-h20"): [2_000_000]})
@@ -499,7 +503,7 @@ def test_tables_put_ours_beside_the_paper_only_where_the_settings_match():
     own = dict(result("rhea-h50", "rhea", 50, 50, 0, [900.0]), env_kwargs={"xml_file": "x"})
     text = tables([*results, own])
     assert "| not the paper's settings (this grid's rhea-short, rhea-h50) | 439 +- 82 |" in text
-    assert "| 900.0 +- 0.0 (1 seed, 1 episode) | - |" in text.split("## ")[3]
+    assert text.split("## ")[3].splitlines()[-1].endswith("| 900.0 +- 0.0 (1 seed, 1 episode) |")
 
 
 def test_budget_tables_rank_algorithms_with_their_steps_per_executed_action():

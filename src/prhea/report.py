@@ -271,19 +271,25 @@ def tables(
                     + ".",
                 ]
         sections.append("\n".join(lines))
+    # a paper column beside the algorithms that fill one of the paper's columns only
+    beside = {algo for column, algo in column_algo.items() if column is not None}
     lines = [
         "## Every algorithm of this grid",
         "",
-        "| task | " + " | ".join(f"{a} | paper" for a in algos) + " |",
-        "|---|" + "---|---|" * len(algos),
+        "| task | " + " | ".join(f"{a} | paper" if a in beside else a for a in algos) + " |",
+        "|---|" + "".join("---|---|" if a in beside else "---|" for a in algos),
     ]
     for task in tasks:
         cells = []
         for algo in algos:
             runs = _runs(results, task, algo) or _runs(unfinished, task, algo)
+            ours = cell(task, algo) if runs else "-"
+            if algo not in beside:
+                cells.append(ours)
+                continue
             column = paper_column(runs[0]) if runs else None
             paper = PAPER[column].get(task, "-") if column and column_algo[column] == algo else "-"
-            cells.append(f"{cell(task, algo) if runs else '-'} | {paper}")
+            cells.append(f"{ours} | {paper}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     sections.append("\n".join(lines))
     settings = "; ".join(
