@@ -654,16 +654,18 @@ def _paper_score(text: str) -> tuple[float, float]:
     return float(mean), float(std)
 
 
-def scores(results: list[dict], out: Path) -> None:
+def scores(results: list[dict], out: Path, grid_algos: list[str] | None = None) -> None:
     """The tables as a figure: per task, each algorithm's mean +- std over its evaluation
-    episodes, and the paper's number where the settings match its column."""
+    episodes, and the paper's number where the settings match its column. With the grid's
+    algorithms `grid_algos`, each keeps its place and colour from one report to the next
+    (an unfinished one leaves its place empty)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     tasks = list(dict.fromkeys(r["task"] for r in results))
-    algos = list(dict.fromkeys(r["algo"] for r in results))
+    algos = list(dict.fromkeys([*(grid_algos or []), *(r["algo"] for r in results)]))
     fig, axes = _panels(plt, len(tasks), (max(4.5, 0.75 * len(algos) + 1.5), 3.6))
     drawn_paper = False
     for ax, task in zip(axes, tasks, strict=True):
@@ -861,7 +863,7 @@ def write_report(
     atomic_write_bytes(written[0], text.encode())
     atomic_write_bytes(out / "summary.csv", summary_csv(results).encode())
     written.append(out / "summary.csv")
-    scores(results, out / "scores.png")
+    scores(results, out / "scores.png", order[1] if order is not None else None)
     written.append(out / "scores.png")
     budget_figure(results, out / "budget.png")
     written.append(out / "budget.png")
