@@ -354,7 +354,7 @@ def budget_tables(
                     float(returns.mean()),
                     f"| {algo} | {setting} | {returns.mean():.1f} +- {returns.std():.1f} "
                     f"({_count(len(runs), 'seed')}, {_count(returns.size, 'episode')}{more}) "
-                    f"| {steps_per_action(runs):,.0f} | {length:.0f} | {_wall(wall)} |",
+                    f"| {steps_per_action(runs):,.0f} | {length:.4g} | {_wall(wall)} |",
                 )
             )
         rows.sort(key=lambda row: -row[0])
