@@ -62,7 +62,12 @@ PRHEA = "[[algos]]\nname = 'p'\nalgo = 'prhea'\n"
         (HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\nbudget = -5\n", "budget must be >= 1"),
         (HEAD + "max_steps = 0\n" + RHEA, "max_steps must be >= 1"),
         (HEAD + "episodes = 0\n" + RHEA, "episodes must be >= 1"),
-        (HEAD + RHEA + "budget = 100\n", "rhea does not train"),
+        (HEAD + RHEA + "budget = 100\n", "rhea does not train: budget is for prhea and ppo"),
+        (HEAD + RHEA + "train = { gamma = 0.9 }\n", "rhea does not train: train is for prhea"),
+        (
+            HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\ntrain = { seed = 3 }\n",
+            "train.seed is the job's own; set seeds on the algorithm",
+        ),
         (HEAD + RHEA + "episodes = { 'Walker2d-v5' = 2 }\n", "not one of its tasks"),
         (HEAD + RHEA + "tasks = ['Ant-v5']\n", "are not the grid's tasks"),
         (HEAD + RHEA + "planner = { gama = 0.9 }\n", "unknown setting 'gama'"),

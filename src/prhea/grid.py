@@ -406,7 +406,9 @@ def _load_algo(path: Path, index: int, raw: Any, grid_tasks: tuple[str, ...]) ->
                 what = "a p-RHEA training" if key == "train" else "a planner"
                 raise r.error(f"{key} is {what} setting; a ppo algorithm has none")
     elif kind == "rhea" and (r.has("budget") or r.has("train")):
-        raise r.error("rhea does not train: budget and train are for prhea and ppo")
+        key = "budget" if r.has("budget") else "train"
+        whose = "prhea and ppo" if key == "budget" else "prhea"
+        raise r.error(f"rhea does not train: {key} is for {whose}")
     horizon = r.integer("horizon", 20, 1)
     generations = r.integer("generations", 5 if kind == "prhea" else 20, 1)
     algo = Algo(
@@ -444,7 +446,8 @@ def _check_settings(r: _Reader, algo: Algo, task: str) -> None:
         )
     owned = sorted(_JOB_OWNED & set(algo.train))
     if owned:
-        raise r.error(f"train.{owned[0]} is the job's own; set it on the algorithm")
+        where = {"seed": "seeds", "env_id": "tasks", "budget": "budget"}[owned[0]]
+        raise r.error(f"train.{owned[0]} is the job's own; set {where} on the algorithm")
     for key, cls, build in (
         ("planner", PlannerConfig, lambda: Job(task, algo, 0, 1, None).planner_config()),
         ("train", TrainConfig, lambda: TrainConfig(env_id=task, **algo.train_settings())),
