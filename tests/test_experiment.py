@@ -698,3 +698,31 @@ def test_a_ray_jobs_error_names_the_jobs_folder_here_not_its_private_copy(tmp_pa
     )
     other = ValueError("no folder in this one")
     assert _named_here(other, tmp_path) is other
+
+
+def test_a_stopped_local_ray_grid_keeps_its_running_jobs_episodes(tmp_path):
+    # a Ray of this machine's own runs the jobs in the experiment directory: what a running
+    # job finished stays when the grid is stopped (its task's private copy used to be lost)
+    pytest.importorskip("ray")
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        "name = 'g'\ntasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 50\nmax_steps = 20\n"
+        "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 5\ngenerations = 2\n"
+    )
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "prhea.cli", "experiment", str(grid), "--out", str(out)]
+    process = subprocess.Popen(
+        [*command, "--ray", "--no-progress"], stderr=subprocess.PIPE, text=True
+    )
+    first = out / "Hopper-v5/r/seed0/episodes/episode0.json"
+    deadline = time.perf_counter() + 240
+    while not first.exists() and process.poll() is None and time.perf_counter() < deadline:
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=180)
+    assert process.returncode == 130, stderr
+    assert first.exists() and not (out / "Hopper-v5/r/seed0/results.json").exists()
+    played = first.read_bytes()
+    status = subprocess.run([*command, "--status"], capture_output=True, text=True)
+    assert "Hopper-v5/r/seed0  started, episodes " in status.stdout, status.stdout
+    assert first.read_bytes() == played

@@ -414,6 +414,13 @@ def _run_job_portable(
         return result, _read_tree(Path(folder))
 
 
+def _run_job_here(job: Job, folder: str, threads: int) -> tuple[dict[str, Any], dict]:
+    """`run_job` in the job's own folder, for a Ray of this machine's own: its checkpoints
+    and finished episodes land in the experiment directory as they are written, so that a
+    stop or a failure keeps them, as in the local pool."""
+    return run_job(job, Path(folder), threads), {}
+
+
 def select_jobs(jobs: list[Job], only: tuple[str, ...] = ()) -> list[Job]:
     """The jobs whose key (TASK/ALGO/seedN) matches one of the shell-style patterns `only`
     (all of them without patterns); a pattern that matches no job is an error."""
@@ -713,22 +720,31 @@ def _named_here(error: BaseException, folder: Path) -> BaseException:
         return ExperimentError(f"{type(error).__name__}: {message}")
 
 
+RAY_STOP_WAIT_S = 60.0  # how long a stopped grid waits for its local Ray tasks to stop
+
+
 def _run_on_ray(
     jobs: list[Job], out: Path, threads: int, address: str, report: Callable[[int, int], None]
 ):
     """Yield (job, result), or (job, the error it stopped with), as Ray tasks finish; each
     finished task's files are written under `out`.
-    A Ray task's files come back only when it finishes, so the work left counts whole jobs."""
+    On a Ray of this machine's own ("local") the tasks run in the jobs' folders; on a
+    cluster a task's files come back only when it finishes, so the work left counts whole
+    jobs, and a stop loses what the running tasks did."""
     try:
         import ray
     except ImportError:
         raise ExperimentError("--ray needs Ray: pip install 'prhea[ray]'") from None
     _init_ray(ray, address)
+    here = address == "local"  # the tasks share this machine's disk
     try:
-        task = ray.remote(num_cpus=threads)(_run_job_portable)
+        task = ray.remote(num_cpus=threads)(_run_job_here if here else _run_job_portable)
         refs = {}
         for job in jobs:
             folder = out / job.key
+            if here:
+                refs[task.remote(job, str(folder.resolve()), threads)] = job
+                continue
             files = _read_tree(folder) if folder.exists() else {}
             refs[task.remote(job, files, threads)] = job
         remaining = list(refs)
@@ -755,6 +771,12 @@ def _run_on_ray(
                 _write_tree(out / job.key, files)
                 yield job, result
         except BaseException:  # on a cluster, tasks outlive the driver unless cancelled
+            if here and remaining:  # asked to stop first: trainings checkpoint as they stop
+                for ref in remaining:
+                    with contextlib.suppress(Exception):
+                        ray.cancel(ref)
+                with contextlib.suppress(Exception), handling(signal.SIG_IGN):
+                    ray.wait(remaining, num_returns=len(remaining), timeout=RAY_STOP_WAIT_S)
             for ref in remaining:
                 with contextlib.suppress(Exception):
                     ray.cancel(ref, force=True)
