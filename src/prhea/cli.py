@@ -1063,6 +1063,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
         print("\n".join(grid_status(grid, out, args.workers, tuple(args.only))))
         return 0
+    if args.ray not in (None, "local"):
+        from prhea.experiment import _check_reachable
+
+        _check_reachable(args.ray)  # before the progress bar: an error is its only line
     bar = _progress(
         len(select_jobs(jobs_of(grid), tuple(args.only))),
         f"experiment {grid.name}",
