@@ -64,7 +64,9 @@ def test_a_ppo_job_trains_plays_and_reports(tmp_path):
     assert again.score == result["episodes"][0]["return"]
     write_report(out, with_videos=False)
     table = (out / "tables.md").read_text()
-    assert "| ppo | paper |" in table and "PPO (Stable-Baselines3" in table
+    assert "| task | ppo |" in table and "PPO (Stable-Baselines3" in table
+    # 1,024 env steps are not the paper's PPO2 (1M): its column says so and names the job
+    assert "| not the paper's settings (this grid's ppo) | 2316 +- 796 |" in table
 
 
 def test_the_zoo_hyperparameters_cover_the_paper_tasks():
