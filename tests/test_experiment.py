@@ -726,3 +726,55 @@ def test_a_stopped_local_ray_grid_keeps_its_running_jobs_episodes(tmp_path):
     status = subprocess.run([*command, "--status"], capture_output=True, text=True)
     assert "Hopper-v5/r/seed0  started, episodes " in status.stdout, status.stdout
     assert first.read_bytes() == played
+
+
+def test_a_stopped_ray_cluster_grid_gets_its_running_jobs_files_back(tmp_path):
+    # On a cluster a task runs the job in a private folder of its node and sends the files
+    # back when it ends. A stop asks the tasks to stop first: the training's checkpoint and
+    # the evaluation's finished episodes come back (they used to be lost with the folder).
+    # A Ray of this machine's own stands in for the cluster, its tasks made to run as a
+    # cluster's do.
+    pytest.importorskip("ray")
+    import tempfile
+    import uuid
+
+    marker = f"stop{uuid.uuid4().hex[:8]}"
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        f"name = 'g'\ntasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 50\nmax_steps = 20\n"
+        f"[[algos]]\nname = '{marker}r'\nalgo = 'rhea'\nhorizon = 5\ngenerations = 2\n"
+        f"[[algos]]\nname = '{marker}p'\nalgo = 'prhea'\nbudget = 1_000_000\nhorizon = 5\n"
+    )
+    out = tmp_path / "out"
+    driver = (
+        "import sys, prhea.experiment as e; e._shares_disk = lambda address: False; "
+        "from prhea.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
+    args = ["experiment", str(grid), "--out", str(out), "--no-progress"]
+    process = subprocess.Popen(
+        [sys.executable, "-c", driver, *args, "--ray"], stderr=subprocess.PIPE, text=True
+    )
+
+    def private(name: str) -> list[Path]:  # the tasks' folders, found by their job.json
+        return [
+            p
+            for p in Path(tempfile.gettempdir()).glob(f"prhea-job-*/{name}")
+            if marker in (p.parents[len(Path(name).parts) - 1] / "job.json").read_text()
+        ]
+
+    deadline = time.perf_counter() + 300
+    while process.poll() is None and time.perf_counter() < deadline:
+        with contextlib.suppress(OSError):
+            if private("episodes/episode0.json") and private("train/progress.csv"):
+                break
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=240)
+    assert process.returncode == 130, stderr
+    played = out / f"Hopper-v5/{marker}r/seed0/episodes/episode0.json"
+    assert played.exists() and not played.parents[1].joinpath("results.json").exists()
+    trained = out / f"Hopper-v5/{marker}p/seed0/train"
+    assert (trained / "checkpoint.npz").exists() and (trained / "progress.csv").exists()
+    status = run_cli("experiment", str(grid), "--out", str(out), "--status")
+    assert f"Hopper-v5/{marker}r/seed0  started, episodes " in status.stdout, status.stdout
+    assert f"Hopper-v5/{marker}p/seed0  started, training " in status.stdout, status.stdout

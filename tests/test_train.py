@@ -32,7 +32,11 @@ def run_cli(*args, timeout=600):
 
 
 def progress_rows(run_dir):
-    lines = (run_dir / "progress.csv").read_text().splitlines()
+    # every row ends as the header does: a resume rewrites the rows it keeps with "\n", so
+    # an appended "\r\n" (the csv module's default) made a resumed file differ in bytes
+    raw = (run_dir / "progress.csv").read_bytes()
+    assert b"\r" not in raw
+    lines = raw.decode().splitlines()
     assert lines[0] == ",".join(PROGRESS_COLUMNS)
     timing = {PROGRESS_COLUMNS.index(c) for c in ("wall_s", "sim_steps_per_s", "learn_s")}
     return [[v for i, v in enumerate(r.split(",")) if i not in timing] for r in lines[1:]]
@@ -93,13 +97,13 @@ def test_a_resume_on_a_machine_whose_arithmetic_differs_warns(tmp_path, monkeypa
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the same machine: no warning
         Trainer.resume(tmp_path / "run", threads=1).close()
-    elsewhere = {**checkpoint.numerics(), "blas": ["openblas SkylakeX"]}
+    elsewhere = {**checkpoint.numerics(), "blas": ["openblas Elsewhere"]}  # not this CPU
     monkeypatch.setattr(checkpoint, "numerics", lambda: elsewhere)
     trainer = Trainer.create(TrainConfig(**TINY), tmp_path / "moved", threads=1)
     trainer.run(stop_after_cycles=2)
     trainer.close()
     monkeypatch.undo()
-    with pytest.warns(UserWarning, match="arithmetic differs .blas .'openblas SkylakeX'. there"):
+    with pytest.warns(UserWarning, match="arithmetic differs .blas .'openblas Elsewhere'. there"):
         Trainer.resume(tmp_path / "moved", threads=1).close()
 
 

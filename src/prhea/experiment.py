@@ -403,15 +403,33 @@ def _write_tree(folder: Path, files: dict[str, bytes]) -> None:
 
 def _run_job_portable(
     job: Job, files: dict[str, bytes], threads: int
-) -> tuple[dict[str, Any], dict[str, bytes]]:
+) -> tuple[dict[str, Any] | BaseException, dict[str, bytes]]:
     """`run_job` in a private folder of whichever machine runs it. The job's files travel
-    both ways by value, so the experiment directory need not be on shared storage."""
+    both ways by value, so the experiment directory need not be on shared storage.
+    Returns the results, or the error the job stopped with (an interrupt: Ray's cancel),
+    with the job's files either way: what a stopped training checkpointed and the episodes
+    a stopped evaluation finished come back as they would stay in a local job's folder."""
     import tempfile
 
     with tempfile.TemporaryDirectory(prefix="prhea-job-") as folder:
         _write_tree(Path(folder), files)
-        result = run_job(job, Path(folder), threads)
-        return result, _read_tree(Path(folder))
+        try:
+            outcome: dict[str, Any] | BaseException = run_job(job, Path(folder), threads)
+        except BaseException as exc:  # noqa: BLE001 - returned, with the files, to the driver
+            outcome = _transportable(exc)
+        return outcome, _read_tree(Path(folder))
+
+
+def _transportable(error: BaseException) -> BaseException:
+    """`error`, or where Ray could not send it back (an exception that does not pickle),
+    an ExperimentError with its text, so that the job's files still come back with it."""
+    import pickle  # Ray's own transport; nothing is stored with it
+
+    try:
+        pickle.loads(pickle.dumps(error))
+    except Exception:
+        return ExperimentError(f"{type(error).__name__}: {error}")
+    return error
 
 
 def _run_job_here(job: Job, folder: str, threads: int) -> tuple[dict[str, Any], dict]:
@@ -419,6 +437,12 @@ def _run_job_here(job: Job, folder: str, threads: int) -> tuple[dict[str, Any], 
     and finished episodes land in the experiment directory as they are written, so that a
     stop or a failure keeps them, as in the local pool."""
     return run_job(job, Path(folder), threads), {}
+
+
+def _shares_disk(address: str) -> bool:
+    """Whether the Ray at `address` runs its tasks on this machine's disk: a Ray of this
+    machine's own does; a cluster's tasks get the jobs' files by value."""
+    return address == "local"
 
 
 def select_jobs(jobs: list[Job], only: tuple[str, ...] = ()) -> list[Job]:
@@ -720,7 +744,7 @@ def _named_here(error: BaseException, folder: Path) -> BaseException:
         return ExperimentError(f"{type(error).__name__}: {message}")
 
 
-RAY_STOP_WAIT_S = 60.0  # how long a stopped grid waits for its local Ray tasks to stop
+RAY_STOP_WAIT_S = 60.0  # how long a stopped grid waits for its Ray tasks to stop
 
 
 def _run_on_ray(
@@ -729,14 +753,30 @@ def _run_on_ray(
     """Yield (job, result), or (job, the error it stopped with), as Ray tasks finish; each
     finished task's files are written under `out`.
     On a Ray of this machine's own ("local") the tasks run in the jobs' folders; on a
-    cluster a task's files come back only when it finishes, so the work left counts whole
-    jobs, and a stop loses what the running tasks did."""
+    cluster a task's files come back only when it ends, so the work left counts whole jobs.
+    A stop asks the running tasks to stop first (Ray's cancel interrupts them as Ctrl-C
+    does a local job), waits up to RAY_STOP_WAIT_S for them, and keeps what they saved."""
     try:
         import ray
     except ImportError:
         raise ExperimentError("--ray needs Ray: pip install 'prhea[ray]'") from None
     _init_ray(ray, address)
-    here = address == "local"  # the tasks share this machine's disk
+    here = _shares_disk(address)
+
+    def returned(ref: Any) -> tuple[Job, dict[str, Any] | BaseException]:
+        """A finished task's outcome, its files written to its job's folder here."""
+        job = refs[ref]
+        try:
+            outcome, files = ray.get(ref)
+        except ray.exceptions.RayTaskError as exc:  # a task that ran in place
+            cause = getattr(exc, "cause", None)
+            outcome = cause if isinstance(cause, BaseException) else exc
+            files = {}
+        _write_tree(out / job.key, files)
+        if isinstance(outcome, BaseException):
+            outcome = _named_here(outcome, out / job.key)
+        return job, outcome
+
     try:
         task = ray.remote(num_cpus=threads)(_run_job_here if here else _run_job_portable)
         refs = {}
@@ -758,25 +798,24 @@ def _run_on_ray(
                 done, remaining = ray.wait(remaining, num_returns=1, timeout=PROGRESS_EVERY_S)
                 if not done:
                     continue
-                job = refs[done[0]]
-                try:
-                    result, files = ray.get(done[0])
-                except ray.exceptions.RayTaskError as exc:
-                    cause = getattr(exc, "cause", None)
-                    if isinstance(cause, JobInterruptedError | KeyboardInterrupt):
-                        raise
-                    error = cause if isinstance(cause, BaseException) else exc
-                    yield job, _named_here(error, out / job.key)
-                    continue
-                _write_tree(out / job.key, files)
-                yield job, result
+                job, outcome = returned(done[0])
+                if isinstance(outcome, JobInterruptedError | KeyboardInterrupt):
+                    raise outcome  # a task stopped from outside the grid stops it
+                yield job, outcome
         except BaseException:  # on a cluster, tasks outlive the driver unless cancelled
-            if here and remaining:  # asked to stop first: trainings checkpoint as they stop
+            # asked to stop first: trainings checkpoint as they stop, evaluations keep the
+            # episodes they finished, and a cluster's tasks send those files back
+            with handling(signal.SIG_IGN):
                 for ref in remaining:
                     with contextlib.suppress(Exception):
                         ray.cancel(ref)
-                with contextlib.suppress(Exception), handling(signal.SIG_IGN):
-                    ray.wait(remaining, num_returns=len(remaining), timeout=RAY_STOP_WAIT_S)
+                with contextlib.suppress(Exception):
+                    stopped, remaining = ray.wait(
+                        remaining, num_returns=len(remaining), timeout=RAY_STOP_WAIT_S
+                    )
+                    for ref in stopped:
+                        with contextlib.suppress(Exception):
+                            returned(ref)
             for ref in remaining:
                 with contextlib.suppress(Exception):
                     ray.cancel(ref, force=True)

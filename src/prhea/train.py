@@ -603,7 +603,7 @@ class Trainer:
 
     def _append_progress(self, row: dict[str, Any]) -> None:
         line = io.StringIO()
-        csv.writer(line).writerow([row[k] for k in PROGRESS_COLUMNS])
+        csv.writer(line, lineterminator="\n").writerow([row[k] for k in PROGRESS_COLUMNS])
         with open(self.run_dir / "progress.csv", "a") as f:
             f.write(line.getvalue())
             f.flush()
