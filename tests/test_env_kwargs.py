@@ -1,6 +1,7 @@
 """Env keyword arguments from the CLI and from grids, recorded and used again."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -188,3 +189,45 @@ def test_bench_of_a_checkpoint_times_the_env_and_optimiser_it_trained_with(tmp_p
     assert "timing in the env the networks trained in (--env-kwargs frame_skip:5)" in (
         result.stderr
     )
+
+
+def test_a_cluster_node_finds_a_relative_model_file_as_the_grid_does_and_refuses_another(
+    tmp_path, monkeypatch
+):
+    # A Ray cluster's task runs in a folder of its node: a relative xml_file is the grid's
+    # file (relative to where the grid runs), and a node whose file differs refuses the job
+    # rather than play another model under the grid's name
+    import gymnasium
+
+    from prhea.experiment import _origin, _run_job_portable
+    from prhea.grid import jobs_of, load_grid
+
+    assets = __import__("pathlib").Path(gymnasium.__file__).parent / "envs/mujoco/assets"
+    grid_dir = tmp_path / "grid"
+    grid_dir.mkdir()
+    (grid_dir / "my_hopper.xml").write_text((assets / "hopper.xml").read_text())
+    (grid_dir / "g.toml").write_text(
+        "name = 'g'\ntasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 1\nmax_steps = 2\n"
+        "env_kwargs = { 'Hopper-v5' = { xml_file = 'my_hopper.xml' } }\n"
+        "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 2\ngenerations = 1\n"
+    )
+    monkeypatch.chdir(grid_dir)
+    (job,) = jobs_of(load_grid(grid_dir / "g.toml"))
+    origin = _origin(job)
+    node = tmp_path / "node"  # the node's own working directory, without the file
+    node.mkdir()
+    monkeypatch.chdir(node)
+    outcome, files = _run_job_portable(job, {}, 1, origin)
+    assert not isinstance(outcome, BaseException), outcome
+    assert outcome["episodes"][0]["length"] == 2 and "results.json" in files
+    assert os.getcwd() == str(node)
+
+    (grid_dir / "my_hopper.xml").write_text((assets / "hopper.xml").read_text() + "<!-- -->\n")
+    outcome, files = _run_job_portable(job, {}, 1, origin)
+    assert isinstance(outcome, Exception) and "results.json" not in files
+    assert str(outcome).startswith(
+        f"xml_file {grid_dir / 'my_hopper.xml'} is not the grid's file on the Ray node "
+    )
+    (grid_dir / "my_hopper.xml").unlink()
+    outcome, _ = _run_job_portable(job, {}, 1, origin)
+    assert " is missing on the Ray node " in str(outcome)

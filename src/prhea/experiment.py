@@ -402,22 +402,65 @@ def _write_tree(folder: Path, files: dict[str, bytes]) -> None:
 
 
 def _run_job_portable(
-    job: Job, files: dict[str, bytes], threads: int
+    job: Job, files: dict[str, bytes], threads: int, origin: dict[str, Any] | None = None
 ) -> tuple[dict[str, Any] | BaseException, dict[str, bytes]]:
     """`run_job` in a private folder of whichever machine runs it. The job's files travel
     both ways by value, so the experiment directory need not be on shared storage.
     Returns the results, or the error the job stopped with (an interrupt: Ray's cancel),
     with the job's files either way: what a stopped training checkpointed and the episodes
-    a stopped evaluation finished come back as they would stay in a local job's folder."""
+    a stopped evaluation finished come back as they would stay in a local job's folder.
+    `origin` (`_origin`) is where the grid runs: a model file the job names (`xml_file`)
+    is looked up as the grid's command would, and must be the same file there."""
     import tempfile
 
     with tempfile.TemporaryDirectory(prefix="prhea-job-") as folder:
         _write_tree(Path(folder), files)
         try:
-            outcome: dict[str, Any] | BaseException = run_job(job, Path(folder), threads)
+            with _in_directory((origin or {}).get("cwd")):
+                _check_model_files(job, (origin or {}).get("env_files"))
+                outcome: dict[str, Any] | BaseException = run_job(job, Path(folder), threads)
         except BaseException as exc:  # noqa: BLE001 - returned, with the files, to the driver
             outcome = _transportable(exc)
         return outcome, _read_tree(Path(folder))
+
+
+def _origin(job: Job) -> dict[str, Any]:
+    """Where the grid's command runs, for a job that a cluster node runs: the directory a
+    relative model file is relative to, and the SHA-256 of the job's model files there."""
+    return {"cwd": os.getcwd(), "env_files": job.env_files()}
+
+
+@contextlib.contextmanager
+def _in_directory(path: str | None) -> Iterator[None]:
+    """Run in `path` where this machine has it (a cluster's shared storage), else here."""
+    if not path or not os.path.isdir(path):
+        yield
+        return
+    before = os.getcwd()
+    os.chdir(path)
+    try:
+        yield
+    finally:
+        os.chdir(before)
+
+
+def _check_model_files(job: Job, expected: dict[str, str] | None) -> None:
+    """Refuse to run a job whose model files differ on this node from the grid's own: its
+    results would be another model's under the grid's name."""
+    if expected is None:
+        return
+    from prhea.sim.userenv import resolve_env_kwargs
+
+    here = job.env_files()
+    for key, sha in expected.items():
+        if here.get(key) != sha:
+            path = resolve_env_kwargs(job.env_kwargs).get(key)
+            state = "is missing" if here.get(key) == "missing" else "is not the grid's file"
+            raise ExperimentError(
+                f"{key} {path} {state} on the Ray node {socket.gethostname()}; every node of "
+                "a cluster needs the model files at the same path as the machine the grid "
+                "runs on (shared storage, or a copy)"
+            )
 
 
 def _transportable(error: BaseException) -> BaseException:
@@ -786,7 +829,7 @@ def _run_on_ray(
                 refs[task.remote(job, str(folder.resolve()), threads)] = job
                 continue
             files = _read_tree(folder) if folder.exists() else {}
-            refs[task.remote(job, files, threads)] = job
+            refs[task.remote(job, files, threads, _origin(job))] = job
         remaining = list(refs)
         try:
             slots = max(1, int(ray.cluster_resources().get("CPU", threads)) // threads)
