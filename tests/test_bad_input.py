@@ -477,3 +477,28 @@ def test_a_grid_is_refused_in_another_grids_experiment_directory(tmp_path):
     forced = subprocess.run([*command, "--force", "--no-progress"], capture_output=True, text=True)
     assert forced.returncode == 0, forced.stderr
     assert json.loads((out / "grid.json").read_text())["name"] == "second"
+
+
+def test_a_mujoco_gl_that_mujoco_does_not_know_is_one_line():
+    # MuJoCo refuses it when it is imported, which every command does (--help too)
+    env = {**os.environ, "MUJOCO_GL": "bogus"}
+    for args in (["--help"], ["play", "Hopper-v5"]):
+        result = subprocess.run(
+            [sys.executable, "-m", "prhea", *args], capture_output=True, text=True, env=env
+        )
+        assert result.returncode == 2
+        assert result.stderr.strip().splitlines() == [
+            "prhea: error: MuJoCo does not know MUJOCO_GL='bogus'; use egl (headless, the "
+            "default), osmesa or glfw, or unset it"
+        ]
+
+
+def test_a_bare_prhea_shows_its_commands_and_version_says_which():
+    bare = subprocess.run([sys.executable, "-m", "prhea"], capture_output=True, text=True)
+    assert bare.returncode == 2 and bare.stderr.startswith("usage: prhea ")
+    for command in ("play", "train", "experiment", "report", "bench"):
+        assert f"    {command} " in bare.stderr
+    from importlib.metadata import version
+
+    shown = run_cli("--version")
+    assert shown.returncode == 0 and shown.stdout.strip() == f"prhea {version('prhea')}"

@@ -92,6 +92,33 @@ def test_video_records_the_first_episode(tmp_path):
     steps = json.loads(result.stdout)["episodes"][0]["length"]
     assert frames.shape[0] == steps + 1  # the reset frame and one per step
     assert frames.std() > 1  # not a blank image
+    again = run_cli(
+        "play", "InvertedPendulum-v5", "--horizon", "4", "--generations", "2",
+        "--max-steps", "6", "--video", str(video), "--no-progress",
+    )  # fmt: skip
+    assert f"prhea: video of episode 1 written to {video}" in again.stderr
+
+
+@pytest.mark.parametrize("backend", ["osmesa", "glfw", "glx"])
+def test_a_gl_backend_that_fails_gives_one_line_that_names_the_others(tmp_path, backend):
+    # the half-made viewer and GL context used to print their destructors' tracebacks after
+    # the error, GLFW its warnings before it, and the hint named the backend that failed
+    env = {**os.environ, "MUJOCO_GL": backend, "DISPLAY": ""}
+    result = subprocess.run(
+        [sys.executable, "-m", "prhea", "play", "InvertedPendulum-v5", "--horizon", "2",
+         "--generations", "1", "--max-steps", "2", "--video", str(tmp_path / "v.mp4"),
+         "--no-progress"],
+        capture_output=True, text=True, timeout=300, env=env,
+    )  # fmt: skip
+    if result.returncode == 0:
+        pytest.skip(f"MUJOCO_GL={backend} renders on this machine")
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("prhea: error: offscreen rendering failed ("), (
+        result.stderr
+    )
+    assert f"MUJOCO_GL={backend} " not in lines[0].split("); try ")[-1]
+    assert not (tmp_path / "v.mp4").exists()
 
 
 FOLLOW_SCRIPT = """

@@ -6,6 +6,7 @@ back until the imports are done, then stops the command with one line, as it doe
 
 from __future__ import annotations
 
+import os
 import sys
 
 from prhea.stopping import interrupts_after
@@ -18,6 +19,15 @@ def main() -> int:
     except KeyboardInterrupt:
         print("prhea: interrupted while starting; nothing was done", file=sys.stderr)
         return 130
+    except RuntimeError as exc:  # MuJoCo refuses, at import, a MUJOCO_GL it does not know
+        if "MUJOCO_GL" not in str(exc):
+            raise
+        print(
+            f"prhea: error: MuJoCo does not know MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}; "
+            "use egl (headless, the default), osmesa or glfw, or unset it",
+            file=sys.stderr,
+        )
+        return 2
     return run()
 
 

@@ -317,12 +317,22 @@ def _grid_keys_text() -> str:
     return doc[doc.index("A grid file") :].replace("`", "").strip()
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("prhea")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "(not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="prhea",
         description="Rolling-horizon evolution (RHEA, p-RHEA) on an exact, native copy of "
         "a Gymnasium MuJoCo env.",
     )
+    parser.add_argument("--version", action="version", version=f"prhea {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     play = sub.add_parser(
@@ -812,7 +822,10 @@ def cmd_play(args: argparse.Namespace) -> int:
         print(json.dumps(result))
     else:
         if saved:
-            _say(f"prhea: {len(saved)} trajectories written to {args.save_trajectories}")
+            noun = "trajectory" if len(saved) == 1 else "trajectories"
+            _say(f"prhea: {len(saved)} {noun} written to {args.save_trajectories}")
+        if args.video:
+            _say(f"prhea: video of episode 1 written to {args.video}")
         knots = (
             f" over {config.knots} {config.interpolation} knot{'s' * (config.knots != 1)}"
             if config.knots
@@ -1325,6 +1338,9 @@ def _main(argv: list[str] | None, interrupts: list[int]) -> int:
 
         _quiet_mujoco_warnings()
         parser = build_parser()
+        if not (sys.argv[1:] if argv is None else argv):  # a bare `prhea`: what it can do
+            parser.print_help(sys.stderr)
+            return 2
         args = parser.parse_args(argv)
         if args.command in ("train", "bench", "play"):
             args.explicit = _explicit_options(parser, argv)

@@ -240,6 +240,40 @@ class NoRenderingError(RuntimeError):
     """No OpenGL backend for offscreen rendering."""
 
 
+# MuJoCo's offscreen OpenGL backends on Linux, and what each needs
+GL_BACKENDS = {"egl": "a GPU driver or Mesa's libEGL", "osmesa": "Mesa's libOSMesa"}
+
+
+def _other_backends() -> str:
+    """What to try where the MUJOCO_GL backend in use failed."""
+    current = os.environ.get("MUJOCO_GL", "").lower()
+    others = [f"MUJOCO_GL={name} ({needs})" for name, needs in GL_BACKENDS.items()]
+    others = [o for o in others if not o.startswith(f"MUJOCO_GL={current} ")]
+    return "try " + " or ".join(others) if others else "install a GL backend"
+
+
+def _free_quietly(error: BaseException) -> None:
+    """Free what a failed render left half made (a viewer, a GL context) now, without the
+    errors their destructors print about the attributes they never got."""
+    import gc
+    import sys
+    import traceback
+
+    previous = sys.unraisablehook
+
+    def hook(unraisable: object) -> None:
+        if isinstance(getattr(unraisable, "exc_value", None), KeyboardInterrupt):
+            previous(unraisable)  # a Ctrl-C still counts (prhea.cli's hook)
+
+    sys.unraisablehook = hook
+    try:
+        traceback.clear_frames(error.__traceback__)
+        error.__traceback__ = None
+        gc.collect()
+    finally:
+        sys.unraisablehook = previous
+
+
 def tracking_camera(model: mujoco.MjModel) -> int:
     """The id of the model's first camera that follows the robot (MuJoCo's `track` or
     `trackcom` mode; Gymnasium's locomotion tasks name theirs "track"), or -1 for none."""
@@ -297,21 +331,34 @@ class VideoRecorder:
         self.writer = imageio.get_writer(self.tmp, fps=fps, codec="libx264", macro_block_size=8)
 
     def __call__(self) -> None:
-        try:
-            if self.follow >= 0 and getattr(self.renderer, "viewer", None) is None:
-                self.env.render()  # makes the viewer, whose camera is then set to follow
-            if self.follow >= 0:
-                import mujoco
+        import warnings
 
-                camera = self.renderer.viewer.cam
-                camera.type, camera.trackbodyid = mujoco.mjtCamera.mjCAMERA_TRACKING, self.follow
-            frame = self.env.render()
-        except Exception as exc:  # the GL backends raise many kinds of errors
-            raise NoRenderingError(
-                f"offscreen rendering failed ({type(exc).__name__}: {exc}); set MUJOCO_GL=egl "
-                "(GPU or Mesa's libEGL) or MUJOCO_GL=osmesa"
-            ) from None
+        # a backend's warnings (GLFW's "DISPLAY is missing") explain its failure: they go
+        # into the one error line, and are shown as usual when the frame renders
+        with warnings.catch_warnings(record=True) as warned:
+            warnings.simplefilter("always")
+            try:
+                frame = self._render()
+            except Exception as exc:  # the GL backends raise many kinds of errors
+                said = [str(w.message) for w in warned[:1]]
+                reason = "; ".join([f"{type(exc).__name__}: {exc}", *said])
+                _free_quietly(exc)
+                raise NoRenderingError(
+                    f"offscreen rendering failed ({reason}); {_other_backends()}"
+                ) from None
+        for w in warned:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         self.writer.append_data(frame)
+
+    def _render(self) -> np.ndarray:
+        if self.follow >= 0 and getattr(self.renderer, "viewer", None) is None:
+            self.env.render()  # makes the viewer, whose camera is then set to follow
+        if self.follow >= 0:
+            import mujoco
+
+            camera = self.renderer.viewer.cam
+            camera.type, camera.trackbodyid = mujoco.mjtCamera.mjCAMERA_TRACKING, self.follow
+        return self.env.render()
 
     def close(self, keep: bool = True) -> None:
         self.writer.close()
