@@ -237,7 +237,7 @@ def test_a_failing_job_does_not_stop_the_others(tmp_path, ray_address):
     with pytest.raises(ExperimentError) as failed:
         run_experiment(load_grid(grid), out, workers=1, ray_address=ray_address)
     message = str(failed.value)
-    assert message.startswith("1 of 2 jobs failed, the others finished (Hopper-v5/p/seed0: ")
+    assert message.startswith("1 of 2 jobs failed, the other finished (Hopper-v5/p/seed0: ")
     assert "CheckpointError" in message and "\n" not in message
     assert (out / "Hopper-v5/r/seed0/results.json").exists()  # played after the failure
 
@@ -778,3 +778,55 @@ def test_a_stopped_ray_cluster_grid_gets_its_running_jobs_files_back(tmp_path):
     status = run_cli("experiment", str(grid), "--out", str(out), "--status")
     assert f"Hopper-v5/{marker}r/seed0  started, episodes " in status.stdout, status.stdout
     assert f"Hopper-v5/{marker}p/seed0  started, training " in status.stdout, status.stdout
+
+
+HIDDEN_EXTRAS_DRIVER = (
+    "import sys, importlib.util as u; real = u.find_spec; "
+    "u.find_spec = lambda name, *a: None if name in sys.argv[1].split(',') else real(name, *a); "
+    "from prhea.cli import main; sys.exit(main(sys.argv[2:]))"
+)
+
+
+@pytest.mark.parametrize(
+    ("hidden", "grid_text", "extra", "needle"),
+    [
+        ("ray", "", ["--ray"], "--ray needs Ray: pip install 'prhea[ray]'"),
+        (
+            "stable_baselines3",
+            "[[algos]]\nname = 'ppo'\nalgo = 'ppo'\nbudget = 2048\n",
+            [],
+            "the grid's ppo jobs (InvertedPendulum-v5/ppo/seed0) need Stable-Baselines3: pip "
+            "install 'prhea[baselines]'",
+        ),
+    ],
+)
+def test_a_grid_that_needs_a_missing_extra_is_refused_before_anything_is_written(
+    tmp_path, hidden, grid_text, extra, needle
+):
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        "name = 'g'\ntasks = ['InvertedPendulum-v5']\nseeds = [0]\nepisodes = 1\nmax_steps = 2\n"
+        + (grid_text or "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 2\ngenerations = 1\n")
+    )
+    out = tmp_path / "out"
+    result = subprocess.run(
+        [sys.executable, "-c", HIDDEN_EXTRAS_DRIVER, hidden, "experiment", str(grid), "--out",
+         str(out), "--no-progress", *extra],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [f"prhea: error: {needle}"]
+    assert not (out / "grid.json").exists()  # a later grid there is not refused for it
+
+
+def test_a_grid_whose_only_job_failed_does_not_speak_of_others():
+    from prhea.experiment import ExperimentError, _all_results
+    from prhea.grid import jobs_of, load_grid
+
+    jobs = jobs_of(load_grid(EXAMPLES / "tiny.toml"))
+    with pytest.raises(ExperimentError) as one:
+        _all_results(jobs[:1], {}, {jobs[0].key: "ValueError: x"})
+    assert str(one.value) == f"1 of 1 job failed ({jobs[0].key}: ValueError: x)"
+    with pytest.raises(ExperimentError) as three:
+        _all_results(jobs[:3], {}, {jobs[0].key: "ValueError: x"})
+    assert str(three.value).startswith("1 of 3 jobs failed, the others finished (")

@@ -582,8 +582,9 @@ def run_experiment(
     every `PROGRESS_EVERY_S` between (`TimeLeft` estimates the time left)."""
     jobs = select_jobs(jobs_of(grid), only)
     check_out(out)
+    _check_installed(jobs, out, ray_address)  # before any job directory is touched
     if ray_address not in (None, "local"):
-        _check_reachable(ray_address)  # before any job directory is touched
+        _check_reachable(ray_address)
     with locked(out, "experiment directory"):
         return _run_experiment_locked(grid, jobs, out, workers, progress, ray_address, force)
 
@@ -690,10 +691,16 @@ def _all_results(
 ) -> list[dict[str, Any]]:
     if failed:
         listed = "; ".join(f"{key}: {message}" for key, message in sorted(failed.items()))
+        noun = "job" if len(jobs) == 1 else "jobs"
         raise ExperimentError(
-            f"{len(failed)} of {len(jobs)} jobs failed, the others finished ({listed})"
+            f"{len(failed)} of {len(jobs)} {noun} failed{_others(jobs, failed)} ({listed})"
         )
     return [results[job.key] for job in jobs]
+
+
+def _others(jobs: list[Job], failed: dict[str, str]) -> str:
+    others = len(jobs) - len(failed)
+    return "" if not others else ", the other finished" if others == 1 else ", the others finished"
 
 
 def _stop_pool(pool: ProcessPoolExecutor, stop_file: Path) -> None:
@@ -757,6 +764,24 @@ def _init_ray(ray: Any, address: str) -> None:
     if before is not None and threading.current_thread() is threading.main_thread():
         # Ray's driver puts a crash dump on SIGTERM; the grid's own stop comes back
         signal.signal(signal.SIGTERM, before)
+
+
+def _check_installed(jobs: list[Job], out: Path, ray_address: str | None) -> None:
+    """Refuse a grid whose unfinished jobs need an optional extra that is not installed."""
+    from importlib.util import find_spec
+
+    if ray_address is not None and find_spec("ray") is None:
+        raise ExperimentError("--ray needs Ray: pip install 'prhea[ray]'")
+    ppo = [
+        job.key
+        for job in jobs
+        if job.algo.kind == "ppo" and not (out / job.key / "results.json").exists()
+    ]
+    if ppo and (find_spec("stable_baselines3") is None or find_spec("torch") is None):
+        named = ", ".join(ppo[:3]) + (f" and {len(ppo) - 3} more" if len(ppo) > 3 else "")
+        raise ExperimentError(
+            f"the grid's ppo jobs ({named}) need Stable-Baselines3: pip install 'prhea[baselines]'"
+        )
 
 
 def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
