@@ -830,3 +830,29 @@ def test_a_grid_whose_only_job_failed_does_not_speak_of_others():
     with pytest.raises(ExperimentError) as three:
         _all_results(jobs[:3], {}, {jobs[0].key: "ValueError: x"})
     assert str(three.value).startswith("1 of 3 jobs failed, the others finished (")
+
+
+def test_the_figures_label_close_budgets_apart_and_mark_unfinished_jobs(tmp_path, monkeypatch):
+    # budgets of 119.25 and 120 steps per action read "119 119 120 120 ..." on the x axis;
+    # an unfinished algorithm's place in scores.png was an empty slot, as if it scored 0
+    from prhea import report
+
+    def result(algo, sim_steps, kind="rhea"):
+        episode = {"return": 10.0, "length": 4, "sim_steps": sim_steps}
+        return {"task": "Hopper-v5", "algo": algo, "kind": kind, "horizon": 20,
+                "generations": 20, "episodes": [episode], "max_steps": None}  # fmt: skip
+
+    figures = {}
+    monkeypatch.setattr(report, "save_png", lambda fig, out: figures.setdefault(out.name, fig))
+    report.budget_figure([result("a", 477), result("b", 480)], tmp_path / "budget.png")
+    ax = figures["budget.png"].axes[0]
+    figures["budget.png"].canvas.draw()
+    labels = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+    assert labels and len(labels) == len(set(labels)), labels
+    pending = {**result("rhea-h50", 0), "horizon": 50, "generations": 50}
+    report.scores([result("a", 477)], tmp_path / "scores.png", ["a", "rhea-h50"], [pending])
+    ax = figures["scores.png"].axes[0]
+    assert [t.get_text() for t in ax.texts] == ["not finished"]
+    paper_mean = report._paper_score(report.PAPER["RHEA H=50"]["Hopper-v5"])[0]
+    drawn = [line.get_ydata()[0] for line in ax.get_lines() if line.get_marker() == "D"]
+    assert paper_mean in drawn  # the paper's number for the unfinished column is still drawn

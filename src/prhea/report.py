@@ -447,7 +447,11 @@ def budget_figure(results: list[dict], out: Path) -> None:
         if max(xs) >= 10 * min(xs):
             ax.set_xscale("log")
             ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.xaxis.set_major_formatter(matplotlib.ticker.StrMethodFormatter("{x:,.0f}"))
+        ax.xaxis.set_major_formatter(
+            matplotlib.ticker.FuncFormatter(
+                lambda x, pos, ax=ax: _tick_label(x, ax.xaxis.get_majorticklocs(), ax.get_xlim())
+            )
+        )
         if len(set(xs)) == 1:  # one budget: one tick, not several labelled alike
             ax.set_xticks(xs)
         ax.set_title(task)
@@ -460,6 +464,18 @@ def budget_figure(results: list[dict], out: Path) -> None:
             handles.setdefault(label, handle)
     fig.legend(list(handles.values()), list(handles), loc="outside right upper", fontsize="small")
     save_png(fig, out)
+
+
+def _tick_label(x: float, ticks: np.ndarray, view: tuple[float, float]) -> str:
+    """`x` with thousands separators and as many decimals as tell apart the `ticks` within
+    the axis' `view` (budgets of 119.25 and 120 steps per action put ticks 0.1 apart, which
+    whole numbers label alike)."""
+    ticks = np.asarray(ticks, dtype=float)
+    ticks = ticks[(ticks >= min(view)) & (ticks <= max(view))]
+    steps = np.diff(np.sort(ticks))
+    steps = steps[steps > 0]
+    decimals = 0 if not steps.size else max(0, math.ceil(-math.log10(steps.min()) - 1e-9))
+    return f"{x:,.{decimals}f}"
 
 
 def _settings(algo: str, result: dict) -> str:
@@ -654,11 +670,17 @@ def _paper_score(text: str) -> tuple[float, float]:
     return float(mean), float(std)
 
 
-def scores(results: list[dict], out: Path, grid_algos: list[str] | None = None) -> None:
+def scores(
+    results: list[dict],
+    out: Path,
+    grid_algos: list[str] | None = None,
+    unfinished: list[dict] | None = None,
+) -> None:
     """The tables as a figure: per task, each algorithm's mean +- std over its evaluation
     episodes, and the paper's number where the settings match its column. With the grid's
-    algorithms `grid_algos`, each keeps its place and colour from one report to the next
-    (an unfinished one leaves its place empty)."""
+    algorithms `grid_algos`, each keeps its place and colour from one report to the next;
+    the place of one whose jobs are `unfinished` (`unfinished_jobs`) says so, beside the
+    paper's number where it has one."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -671,10 +693,17 @@ def scores(results: list[dict], out: Path, grid_algos: list[str] | None = None) 
     for ax, task in zip(axes, tasks, strict=True):
         for i, algo in enumerate(algos):
             runs = _runs(results, task, algo)
-            if not runs:
-                continue
-            returns = _returns(runs)
-            ax.bar(i - 0.1, returns.mean(), 0.5, yerr=returns.std(), color=f"C{i}", capsize=4)
+            if runs:
+                returns = _returns(runs)
+                ax.bar(i - 0.1, returns.mean(), 0.5, yerr=returns.std(), color=f"C{i}", capsize=4)
+            else:
+                runs = _runs(unfinished or [], task, algo)
+                if not runs:
+                    continue  # not in the grid for this task
+                ax.text(
+                    i - 0.1, 0.03, "not finished", rotation=90, ha="center", va="bottom",
+                    color=f"C{i}", fontsize="small", transform=ax.get_xaxis_transform(),
+                )  # fmt: skip
             column = paper_column(runs[0])
             if column and task in PAPER[column]:
                 mean, std = _paper_score(PAPER[column][task])
@@ -863,7 +892,7 @@ def write_report(
     atomic_write_bytes(written[0], text.encode())
     atomic_write_bytes(out / "summary.csv", summary_csv(results).encode())
     written.append(out / "summary.csv")
-    scores(results, out / "scores.png", order[1] if order is not None else None)
+    scores(results, out / "scores.png", order[1] if order is not None else None, unfinished)
     written.append(out / "scores.png")
     budget_figure(results, out / "budget.png")
     written.append(out / "budget.png")
