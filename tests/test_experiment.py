@@ -34,7 +34,7 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     for path in finished:
         data = json.loads(path.read_text())
         assert len(data["episodes"]) == 2
-    assert list(out.glob("Hopper-v5/prhea-h20/seed*/train/checkpoint.npz"))
+    assert list(out.glob("Hopper-v5/prhea-h5/seed*/train/checkpoint.npz"))
     stamps = [p.stat().st_mtime for p in finished]
     started = time.perf_counter()
     again = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out), "--no-progress")
@@ -44,7 +44,7 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     status = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out), "--status")
     assert status.returncode == 0, status.stderr
     assert status.stdout.splitlines()[-1] == "4 of 4 jobs finished"
-    assert "Hopper-v5/prhea-h20/seed1  finished, training 0.03M/0.03M steps" in status.stdout
+    assert "Hopper-v5/prhea-h5/seed1  finished, training 0.03M/0.03M steps" in status.stdout
     report = run_cli("report", str(out))
     assert report.returncode == 0, report.stderr
     assert "report: videos" in report.stderr  # its progress bar
@@ -54,20 +54,20 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     assert typo.returncode == 2 and len(typo.stderr.strip().splitlines()) == 1, typo.stderr
     assert "--trace-task Hopper: no finished job" in typo.stderr
     table = (out / "tables.md").read_text()
-    assert "| Hopper-v5 |" in table and "rhea-h20" in table and "prhea-h20" in table
+    assert "| Hopper-v5 |" in table and "rhea-h5" in table and "prhea-h5" in table
     assert "285 +- 14" in table  # the paper's RHEA H=20 number, in Table I
-    assert "p-RHEA trained for Hopper-v5 (prhea-h20) 0.03M simulator steps" in table
+    assert "p-RHEA trained for Hopper-v5 (prhea-h5) 0.03M simulator steps" in table
     assert "Job time, summed over the 4 finished jobs" in table
     # 30,000 steps end long before replay_start: the report says the networks never learned
-    assert "Never learned: Hopper-v5/prhea-h20/seed0, Hopper-v5/prhea-h20/seed1." in table
+    assert "Never learned: Hopper-v5/prhea-h5/seed0, Hopper-v5/prhea-h5/seed1." in table
     job_time = table.split("## Job time")[1].splitlines()
     row = next(line for line in job_time if line.startswith("| Hopper-v5 |"))
     assert row.count(", 2 jobs") == 2 and "training), 2 jobs" in row  # p-RHEA trained
     assert "### Hopper-v5" in table  # the budget table: steps per executed action
     rows = list(csv.DictReader((out / "summary.csv").open()))  # the same, for a reader's tools
     assert [(r["task"], r["algo"], r["seeds"], r["episodes"]) for r in rows] == [
-        ("Hopper-v5", "rhea-h20", "0 1", "4"),
-        ("Hopper-v5", "prhea-h20", "0 1", "4"),
+        ("Hopper-v5", "rhea-h5", "0 1", "4"),
+        ("Hopper-v5", "prhea-h5", "0 1", "4"),
     ]
     for row in rows:
         played = [
@@ -85,13 +85,13 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
 
     stopped = tmp_path / "stopped"  # a copy: the checks below use the finished grid
     shutil.copytree(out, stopped)
-    job = stopped / "Hopper-v5" / "prhea-h20" / "seed1"
+    job = stopped / "Hopper-v5" / "prhea-h5" / "seed1"
     first = json.loads((job / "episodes" / "episode0.json").read_text())["return"]
     (job / "results.json").unlink()
     (job / "episodes" / "episode1.json").unlink()
     text = tables(load_results(stopped), unfinished=unfinished_jobs(stopped))
     assert f"; 1 more job not finished (1 of 2 episodes so far: {first:.1f} +- 0.0) |" in text
-    (stopped / "Hopper-v5" / "prhea-h20" / "seed0" / "results.json").unlink()
+    (stopped / "Hopper-v5" / "prhea-h5" / "seed0" / "results.json").unlink()
     text = tables(load_results(stopped), unfinished=unfinished_jobs(stopped))
     assert "| not finished yet (2 jobs; 3 of 4 episodes so far: " in text
     for path in stopped.glob("*/*/seed*/results.json"):  # no job finished: a report says so
@@ -105,19 +105,19 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     if "offscreen rendering failed" not in report.stderr:
         import imageio.v3 as iio
 
-        for algo in ("rhea-h20", "prhea-h20"):
+        for algo in ("rhea-h5", "prhea-h5"):
             frames = iio.imread(out / "videos" / f"Hopper-v5-{algo}.mp4")
             assert frames.shape[0] == 16  # the reset frame and 15 steps
         # a rerun keeps the videos of unchanged trajectories and renders the others again
         made = {p: p.stat().st_mtime_ns for p in (out / "videos").glob("*.mp4")}
-        first = out / "Hopper-v5/rhea-h20/seed0/episodes/episode0.npz"
+        first = out / "Hopper-v5/rhea-h5/seed0/episodes/episode0.npz"
         with np.load(first) as f:
             arrays = dict(f)
         np.savez(first, **{**arrays, "seed": arrays["seed"] + 1})  # another trajectory
         assert run_cli("report", str(out)).returncode == 0
         assert sorted((out / "videos").glob("*.mp4")) == sorted(made)
         kept = {p for p in made if p.stat().st_mtime_ns == made[p]}
-        assert kept == {out / "videos/Hopper-v5-prhea-h20.mp4"}
+        assert kept == {out / "videos/Hopper-v5-prhea-h5.mp4"}
         # a video of an earlier report (a job gone, another grid) goes; a file of one's own stays
         sources_path = out / "videos" / "sources.json"
         sources = json.loads(sources_path.read_text())
@@ -187,7 +187,7 @@ def test_ray_gives_the_same_results_as_the_local_pool(tmp_path):
             line.rsplit("|", 2)[0] if line.startswith("|") else line for line in budget.splitlines()
         ]
         # the Ray tasks' files came back into the experiment directory
-        assert list(out.glob("Hopper-v5/prhea-h20/seed*/train/checkpoint.npz"))
+        assert list(out.glob("Hopper-v5/prhea-h5/seed*/train/checkpoint.npz"))
     assert tables["ray"] == tables["local"]
     for path in sorted((tmp_path / "local").glob("*/*/seed*/results.json")):
         local = json.loads(path.read_text())
