@@ -90,7 +90,7 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
     (job / "results.json").unlink()
     (job / "episodes" / "episode1.json").unlink()
     text = tables(load_results(stopped), unfinished=unfinished_jobs(stopped))
-    assert f"; 1 more job not finished (1 of 2 episodes so far: {first:.1f} +- 0.0) |" in text
+    assert f"; 1 more job not finished (1 of 2 episodes so far: {first:.1f}) |" in text
     (stopped / "Hopper-v5" / "prhea-h5" / "seed0" / "results.json").unlink()
     text = tables(load_results(stopped), unfinished=unfinished_jobs(stopped))
     assert "| not finished yet (2 jobs; 3 of 4 episodes so far: " in text

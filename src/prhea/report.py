@@ -148,7 +148,8 @@ def _so_far(waiting: list[dict]) -> str:
     if not done:
         return ""
     total = sum(u["episodes"] for u in waiting)
-    return f"{len(done)} of {total} episodes so far: {np.mean(done):.1f} +- {np.std(done):.1f}"
+    score = f"{done[0]:.1f}" if len(done) == 1 else f"{np.mean(done):.1f} +- {np.std(done):.1f}"
+    return f"{len(done)} of {total} episodes so far: {score}"
 
 
 def paper_column(result: dict) -> str | None:
