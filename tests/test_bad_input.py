@@ -36,6 +36,9 @@ def run_cli(*args):
         (["play", "foo:bar-v0"], "unknown environment"),
         (["play", "Hopper-v3"], "unknown environment"),  # gymnasium's message spans lines
         (["play", "Hopper-v5", "--sigma-scale", "inf"], "--sigma-scale"),
+        (["play", "Hopper-v5", "--value-weight", "0"], "--value-weight is for --algo prhea"),
+        (["play", "Hopper-v5", "--value-weight", "-0.5"], "--value-weight: must be a finite"),
+        (["train", "Hopper-v5", "--value-weight", "nan"], "--value-weight: must be a finite"),
         (["play", "Hopper-v5", "--threads", "100000"], "--threads"),
         (["play", "Hopper-v5", "--video", "/proc/no/such/dir/v.mp4"], "/proc/no"),
         # refused before the episode is played: an extension the recorder does not write

@@ -78,6 +78,11 @@ PRHEA = "[[algos]]\nname = 'p'\nalgo = 'prhea'\n"
         (HEAD + RHEA + "planner = { reward_scale = nan }\n", "reward_scale must be a finite"),
         (HEAD + RHEA + "planner = { reward_scale = -1.0 }\n", "reward_scale must be a finite"),
         (HEAD + RHEA + "planner = { sigma_scale = inf }\n", "sigma_scale must be a finite"),
+        (HEAD + RHEA + "planner = { value_weight = 0.0 }\n", "value_weight is for prhea"),
+        (
+            HEAD + "[[algos]]\nname = 'p'\nalgo = 'prhea'\nplanner = { value_weight = -1.0 }\n",
+            "value_weight must be a finite number >= 0",
+        ),
         (HEAD + PRHEA + "train = { learning_rate = nan }\n", "learning_rate must be a finite"),
         (HEAD + PRHEA + "train = { learning_rate = -1.0 }\n", "learning_rate must be a finite"),
         (HEAD + PRHEA + "train = { rms_eps = 0.0 }\n", "rms_eps must be a finite number > 0"),

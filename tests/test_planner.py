@@ -161,11 +161,14 @@ def fallen(model, state):
     return SimState(physics, state.warmstart, record)
 
 
+@pytest.mark.parametrize("weight", [1.0, 0.0, 2.5])
 @pytest.mark.parametrize("falls", [False, True])
-def test_prior_hook_seeds_generation_one_and_adds_the_value_term(falls):
+def test_prior_hook_seeds_generation_one_and_adds_the_value_term(falls, weight):
+    # value_weight (not in the paper; 1 is) weighs V(s_L) in the fitness; the value
+    # targets (returns) bootstrap from V(s_L) itself whatever the weight
     env, model = hopper()
     env.reset(seed=0)
-    config = PlannerConfig(horizon=5, generations=1)
+    config = PlannerConfig(horizon=5, generations=1, value_weight=weight)
     action = np.array([0.1, -0.2, 0.3])
     planner = Planner(model, config, np.random.default_rng(0), prior=ConstantPrior(action))
     state = model.capture(env.unwrapped.data)
@@ -175,8 +178,7 @@ def test_prior_hook_seeds_generation_one_and_adds_the_value_term(falls):
         result.actions[: result.length], np.tile(action, (5, 1))[: result.length]
     )
     discount = config.gamma ** np.arange(5)
-    expected = config.reward_scale * result.rewards @ discount
-    if not falls:  # s_L is not terminal (a time limit is not): bootstrap with V(s_L) = 2
-        expected += config.gamma**result.length * 2.0
-    assert np.isclose(result.fitness, expected, rtol=1e-12)
-    assert np.isclose(result.returns[0], result.fitness)
+    rewards = config.reward_scale * result.rewards @ discount
+    value = 0.0 if falls else config.gamma**result.length * 2.0  # s_L is not terminal: V = 2
+    assert np.isclose(result.fitness, rewards + weight * value, rtol=1e-12)
+    assert np.isclose(result.returns[0], rewards + value, rtol=1e-12)

@@ -150,6 +150,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 <= value < math.inf:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {value}")
+    return value
+
+
 def _add_planner_options(parser: argparse.ArgumentParser, generations: int | None) -> None:
     group = parser.add_argument_group("planner (paper defaults)")
     group.add_argument(
@@ -177,6 +187,14 @@ def _add_planner_options(parser: argparse.ArgumentParser, generations: int | Non
         type=_positive_float,
         default=0.1,
         help="rewards are multiplied by this in the fitness (scores stay in env units)",
+    )
+    group.add_argument(
+        "--value-weight",
+        type=_non_negative_float,
+        default=None,
+        help="for --algo prhea: the weight of the value V(s_L) in a sequence's fitness "
+        "(default 1, the paper's; not in the paper otherwise); 0 plans with the policy's "
+        "first generation and the H-step return alone",
     )
     group.add_argument(
         "--sigma-scale",
@@ -749,6 +767,8 @@ def cmd_play(args: argparse.Namespace) -> int:
         raise UsageError("--algo prhea needs --checkpoint RUN_DIR")
     if args.algo == "rhea" and args.checkpoint is not None:
         raise UsageError("--checkpoint is for --algo prhea")
+    if args.algo == "rhea" and args.value_weight is not None:
+        raise UsageError("--value-weight is for --algo prhea: rhea plans without a value")
     if args.seed + args.episodes - 1 > SEED_MAX:
         raise UsageError(f"--seed + --episodes - 1 must be at most {SEED_MAX} (int64 seeds)")
     if args.video is not None:
@@ -831,9 +851,10 @@ def cmd_play(args: argparse.Namespace) -> int:
             if config.knots
             else ""
         )
+        weight = f" value weight {config.value_weight:g}" if config.value_weight != 1 else ""
         print(
             f"{args.env_id} {args.algo} H={config.horizon} NG={config.generations} "
-            f"NP={agent.population_size} {config.optimizer}{knots}: return "
+            f"NP={agent.population_size} {config.optimizer}{knots}{weight}: return "
             f"{result['mean']:.2f} +- {result['std']:.2f} over {len(episodes)} "
             f"episode{'s' if len(episodes) != 1 else ''}, {per_action:.0f} sim steps per "
             "executed action"
@@ -888,6 +909,8 @@ def _planner_settings(config: PlannerConfig, population_size: int) -> dict[str, 
         "interpolation": config.interpolation if config.knots else None,
         "gamma": config.gamma,
         "reward_scale": config.reward_scale,
+        # not in the paper: recorded only where it is not the paper's 1
+        **({"value_weight": config.value_weight} if config.value_weight != 1 else {}),
     }
 
 

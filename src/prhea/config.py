@@ -48,6 +48,10 @@ class PlannerConfig:
     """Discount factor of the fitness."""
     reward_scale: float = 0.1
     """Rewards are multiplied by this before discounting (the original's 0.1)."""
+    value_weight: float = 1.0
+    """Not in the paper (which is 1): the weight of gamma^L V(s_L) in a sequence's fitness
+    under a prior. 0 plans with the policy's first generation and the H-step return alone;
+    the value targets of training bootstrap from V(s_L) whatever the weight."""
     sigma_scale: float = 0.3
     """The search's initial (CMA-ES, iCEM) or sampling (MPPI, predictive sampling) standard
     deviation, as a fraction of each action's range."""
@@ -81,6 +85,8 @@ class PlannerConfig:
             raise ValueError(f"population size must be >= 2, got {self.population_size}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not 0 <= self.value_weight < math.inf:  # also refuses NaN
+            raise ValueError(f"value-weight must be a finite number >= 0, got {self.value_weight}")
         for name in ("sigma_scale", "reward_scale"):  # as the command line's ranges
             if not 0 < getattr(self, name) < math.inf:  # also refuses NaN
                 raise ValueError(

@@ -439,6 +439,8 @@ def _check_settings(r: _Reader, algo: Algo, task: str) -> None:
     for key in ("horizon", "generations"):
         if key in algo.planner:
             raise r.error(f"planner.{key}: set {key} on the algorithm itself")
+    if algo.kind != "prhea" and "value_weight" in algo.planner:
+        raise r.error(f"planner.value_weight is for prhea: {algo.kind} plans without a value")
     if "env_kwargs" in algo.train or "env_kwargs" in algo.planner:
         raise r.error(
             "env_kwargs is the grid's, per task: set env_kwargs = { TASK = { ... } } at its "

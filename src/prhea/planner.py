@@ -260,7 +260,8 @@ class Planner:
         values = self.prior.value(rollout.final_obs) if self.prior is not None else None
         if values is not None:
             final_value = np.where(rollout.terminated, 0.0, values)
-            returns = returns + self.discount[rollout.lengths] * final_value
+            # x 1.0 is exact: the paper's weight gives the paper's fitness to the bit
+            returns = returns + self.discount[rollout.lengths] * (cfg.value_weight * final_value)
         return np.where(rollout.diverged, -np.inf, returns), final_value
 
     def returns(self, rewards: np.ndarray, final_value: float) -> np.ndarray:

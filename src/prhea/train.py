@@ -105,6 +105,7 @@ class TrainConfig:
     population_size: int | None = PlannerConfig.population_size
     gamma: float = PlannerConfig.gamma
     reward_scale: float = PlannerConfig.reward_scale
+    value_weight: float = PlannerConfig.value_weight
     sigma_scale: float = PlannerConfig.sigma_scale
     optimizer: str = PlannerConfig.optimizer
     knots: int | None = PlannerConfig.knots
