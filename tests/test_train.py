@@ -183,7 +183,7 @@ def test_bad_checkpoints_are_rejected(tmp_path):
     said = {"garbage.npz": "is not an .npz archive: not a prhea checkpoint"}  # not "pickled"
     for name, payload in cases.items():
         (tmp_path / name).write_bytes(payload)
-        with pytest.raises(checkpoint.CheckpointError, match=said.get(name, "")):
+        with pytest.raises(checkpoint.CheckpointError, match=said.get(name)):
             checkpoint.load_params(tmp_path / name, "InvertedPendulum-v5", 4, 1)
     with pytest.raises(checkpoint.CheckpointError, match="not 'Hopper-v5'"):
         checkpoint.load_params(tmp_path / "run", "Hopper-v5", 11, 3)
