@@ -222,3 +222,22 @@ def test_the_examples_own_task_plays_through_its_env_copies():
     played = json.loads(result.stdout)
     assert played["backend"] == "env-copy" and played["episodes"][0]["length"] == 3
     assert -1.1 * 3 <= played["mean"] <= -0.8 * 3  # the pole starts hanging: height near -1
+
+
+def test_a_partial_episode_from_before_value_weight_is_continued():
+    # partial episodes saved before PlannerConfig had value_weight hold no such key; the
+    # paper's weight (1) must match them, another weight must not
+    import dataclasses
+
+    from prhea.config import PlannerConfig
+    from prhea.evaluate import PlannerAgent
+
+    agent = PlannerAgent("InvertedPendulum-v5", PlannerConfig(horizon=2, generations=1))
+    try:
+        old = dataclasses.asdict(agent.config)
+        del old["value_weight"]
+        assert agent.setup()["planner"] == old
+        agent.config = PlannerConfig(horizon=2, generations=1, value_weight=0.5)
+        assert agent.setup()["planner"]["value_weight"] == 0.5
+    finally:
+        agent.close()

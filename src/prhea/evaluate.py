@@ -144,11 +144,14 @@ class PlannerAgent:
     def setup(self) -> dict:
         """What an episode of this agent depends on besides its seed, as JSON: a partial
         episode saved under other settings is not continued."""
+        planner = dataclasses.asdict(self.config)
+        if planner["value_weight"] == 1:  # the paper's, as files from before the field hold
+            del planner["value_weight"]
         return {
             "env_id": self.env_id,
             "env_kwargs": self.env_kwargs,
             "algo": self.algo,
-            "planner": dataclasses.asdict(self.config),
+            "planner": planner,
         }
 
     def close(self) -> None:
