@@ -224,20 +224,25 @@ def test_the_examples_own_task_plays_through_its_env_copies():
     assert -1.1 * 3 <= played["mean"] <= -0.8 * 3  # the pole starts hanging: height near -1
 
 
-def test_a_partial_episode_from_before_value_weight_is_continued():
-    # partial episodes saved before PlannerConfig had value_weight hold no such key; the
-    # paper's weight (1) must match them, another weight must not
+def test_a_partial_episode_from_before_a_planner_field_is_continued(tmp_path):
+    # a partial episode saved before PlannerConfig had a field (value_weight) holds no such
+    # key; it was played with the field's default, so that default must match it and
+    # another value must not
     import dataclasses
 
+    from prhea.checkpoint import CheckpointError
     from prhea.config import PlannerConfig
-    from prhea.evaluate import PlannerAgent
+    from prhea.evaluate import PlannerAgent, load_partial, save_partial
+    from prhea.play import PartialEpisode
 
-    agent = PlannerAgent("InvertedPendulum-v5", PlannerConfig(horizon=2, generations=1))
-    try:
-        old = dataclasses.asdict(agent.config)
-        del old["value_weight"]
-        assert agent.setup()["planner"] == old
-        agent.config = PlannerConfig(horizon=2, generations=1, value_weight=0.5)
-        assert agent.setup()["planner"]["value_weight"] == 0.5
-    finally:
-        agent.close()
+    path = tmp_path / "episode0.partial.npz"
+    empty = PartialEpisode(seed=3, actions=np.zeros((0, 1)), rewards=np.zeros(0), sim_steps=0,
+                           wall_s=0.0, planner_state={})  # fmt: skip
+    with PlannerAgent("InvertedPendulum-v5", PlannerConfig(horizon=2, generations=1)) as agent:
+        old = agent.setup()
+        del old["planner"]["value_weight"]
+        save_partial(path, empty, np.random.default_rng(0), old)
+        assert load_partial(path, 3, np.random.default_rng(1), agent.setup()).sim_steps == 0
+        agent.config = dataclasses.replace(agent.config, value_weight=0.5)
+        with pytest.raises(CheckpointError, match="played with other settings"):
+            load_partial(path, 3, np.random.default_rng(1), agent.setup())

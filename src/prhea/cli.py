@@ -140,24 +140,25 @@ def _probability(text: str) -> float:
     return value
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 < value < math.inf:
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {value}")
-    return value
+def _float_option(*, allow_zero: bool):
+    """A finite float option, > 0 or (allow_zero) >= 0."""
+    sign = ">=" if allow_zero else ">"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (value >= 0 if allow_zero else value > 0) or not value < math.inf:
+            raise argparse.ArgumentTypeError(f"must be a finite number {sign} 0, got {value}")
+        return value
+
+    parse.__name__ = f"number {sign} 0"
+    return parse
 
 
-def _non_negative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 <= value < math.inf:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {value}")
-    return value
+_positive_float = _float_option(allow_zero=False)
+_non_negative_float = _float_option(allow_zero=True)
 
 
 def _add_planner_options(parser: argparse.ArgumentParser, generations: int | None) -> None:

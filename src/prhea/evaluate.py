@@ -144,14 +144,11 @@ class PlannerAgent:
     def setup(self) -> dict:
         """What an episode of this agent depends on besides its seed, as JSON: a partial
         episode saved under other settings is not continued."""
-        planner = dataclasses.asdict(self.config)
-        if planner["value_weight"] == 1:  # the paper's, as files from before the field hold
-            del planner["value_weight"]
         return {
             "env_id": self.env_id,
             "env_kwargs": self.env_kwargs,
             "algo": self.algo,
-            "planner": planner,
+            "planner": dataclasses.asdict(self.config),
         }
 
     def close(self) -> None:
@@ -203,8 +200,12 @@ def load_partial(
         raise CheckpointError(f"partial episode {path} is unreadable ({exc}); delete it") from None
     if header["seed"] != seed:
         raise CheckpointError(f"partial episode {path} is of seed {header['seed']}, not {seed}")
-    # a file from before partial episodes recorded their setup is taken as it is
+    # a file from before partial episodes recorded their setup is taken as it is, and one
+    # from before a planner field existed was played with that field's default
     saved_setup = header.get("setup", json.loads(json.dumps(setup)))
+    if isinstance(saved_setup, dict) and isinstance(saved_setup.get("planner"), dict):
+        defaults = json.loads(json.dumps(dataclasses.asdict(PlannerConfig())))
+        saved_setup["planner"] = {**defaults, **saved_setup["planner"]}
     if setup is not None and saved_setup != json.loads(json.dumps(setup)):
         raise CheckpointError(
             f"partial episode {path} was played with other settings; delete it to replay it"

@@ -826,8 +826,8 @@ def _run_on_ray(
     does a local job), waits up to RAY_STOP_WAIT_S for them, and keeps what they saved."""
     try:
         import ray
-    except ImportError:
-        raise ExperimentError("--ray needs Ray: pip install 'prhea[ray]'") from None
+    except ImportError as exc:  # installed (`_check_installed`) but broken
+        raise ExperimentError(f"--ray: Ray is installed but does not import ({exc})") from None
     _init_ray(ray, address)
     here = _shares_disk(address)
 
