@@ -10,18 +10,18 @@ from prhea.play import replay_return
 
 EXPERIMENTS = Path(__file__).parents[1] / "experiments"
 TRAJECTORIES = sorted(EXPERIMENTS.glob("*/*/*/seed*/episodes/episode*.npz"))
+# one test per experiment and task, so that the workers share the replays; a summary is
+# written after its trajectory, so a trajectory without one is an episode being saved
+FINISHED = [p for p in TRAJECTORIES if p.with_suffix(".json").exists()]
+GROUPS = sorted({p.relative_to(EXPERIMENTS).parts[:2] for p in FINISHED})
 
 
-@pytest.mark.skipif(not TRAJECTORIES, reason="no committed experiments in this checkout")
-def test_every_committed_trajectory_replays_to_its_reported_return():
-    checked = 0
-    for path in TRAJECTORIES:
-        summary = path.with_suffix(".json")
-        if not summary.exists():  # written after the trajectory: an episode being saved
-            continue
-        reported = json.loads(summary.read_text())["return"]
+@pytest.mark.skipif(not GROUPS, reason="no committed experiments in this checkout")
+@pytest.mark.parametrize("group", GROUPS, ids="/".join)
+def test_every_committed_trajectory_replays_to_its_reported_return(group):
+    paths = [p for p in FINISHED if p.relative_to(EXPERIMENTS).parts[:2] == group]
+    for path in paths:
+        reported = json.loads(path.with_suffix(".json").read_text())["return"]
         replayed, saved = replay_return(path)
         assert saved == reported, path
         assert replayed == pytest.approx(reported, rel=1e-12, abs=1e-9), path
-        checked += 1
-    assert checked > 0
