@@ -183,6 +183,29 @@ def test_pretrained_priors_ship_with_the_package():
     assert f"no pretrained prior for Reacher-v5; shipped: {', '.join(shipped)}" in missing.stderr
 
 
+def test_play_says_when_the_networks_were_saved_where_the_arithmetic_differs(tmp_path):
+    # a seed's returns depend on the BLAS kernels (OpenBLAS picks them per CPU): a user
+    # comparing with numbers measured elsewhere is told, with the kernels to pick
+    from prhea.checkpoint import numerics
+
+    with np.load(PRETRAINED / "Hopper-v5.npz") as f:
+        arrays = dict(f)
+    header = json.loads(arrays["header"].tobytes())
+    for name, blas in (("here", numerics()["blas"]), ("elsewhere", ["openblas Elsewhere"])):
+        header["numerics"] = {**numerics(), "blas": blas}
+        arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
+        np.savez(tmp_path / f"{name}.npz", **arrays)
+        result = run_cli(
+            "play", "Hopper-v5", "--algo", "prhea", "--checkpoint", str(tmp_path / f"{name}.npz"),
+            "--max-steps", "2", "--threads", "1", "--json",
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        json.loads(result.stdout)  # the note is on stderr only
+        noted = "saved where the arithmetic differs (blas openblas Elsewhere there" in result.stderr
+        assert noted == (name == "elsewhere"), result.stderr
+    assert "OPENBLAS_CORETYPE=Elsewhere runs that machine's BLAS kernels here" in result.stderr
+
+
 def test_prhea_plays_with_the_optimiser_and_knots_its_networks_trained_with(tmp_path):
     run = tmp_path / "run"
     trained = run_cli(

@@ -103,7 +103,7 @@ def test_a_resume_on_a_machine_whose_arithmetic_differs_warns(tmp_path, monkeypa
     trainer.run(stop_after_cycles=2)
     trainer.close()
     monkeypatch.undo()
-    with pytest.warns(UserWarning, match="arithmetic differs .blas .'openblas Elsewhere'. there"):
+    with pytest.warns(UserWarning, match="arithmetic differs .blas openblas Elsewhere there"):
         Trainer.resume(tmp_path / "moved", threads=1).close()
 
 

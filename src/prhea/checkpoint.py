@@ -74,6 +74,25 @@ def numerics() -> dict[str, Any]:
     return {"machine": platform.machine(), "blas": blas, "numpy_simd": simd}
 
 
+def numerics_differ(saved_on: dict[str, Any] | None) -> str | None:
+    """How `numerics()` of the machine a checkpoint was written on (`saved_on`) differs from
+    this machine's, e.g. "blas openblas Haswell there, openblas SkylakeX here"; None where
+    they match or the checkpoint did not record them."""
+    if saved_on is None:
+        return None
+    here = numerics()
+
+    def shown(value: Any) -> str:
+        return " ".join(map(str, value)) if isinstance(value, list) else str(value)
+
+    differs = [
+        f"{key} {shown(saved_on.get(key))} there, {shown(here[key])} here"
+        for key in here
+        if saved_on.get(key) != here[key]
+    ]
+    return "; ".join(differs) or None
+
+
 def save(path: Path, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
     """Write `arrays` and `header` (plus format, versions and array shapes) atomically."""
     arrays = {name: np.asarray(value) for name, value in arrays.items()}

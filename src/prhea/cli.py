@@ -688,6 +688,27 @@ def _progress(total: int | None, desc: str, disable: bool, **options):
     return tqdm(total=total, desc=desc, file=sys.stderr, disable=disable, leave=False, **options)
 
 
+def _say_numerics(saved_on: dict | None) -> None:
+    """A line when the networks were saved on a machine whose arithmetic differs from this
+    one's: a seed's returns then differ from the ones measured there (the value's matrix
+    products round otherwise), which a user comparing with the README's numbers must know."""
+    from prhea.checkpoint import numerics, numerics_differ
+
+    differs = numerics_differ(saved_on)
+    if differs is None:
+        return
+    there = [b.split(" ", 1)[1] for b in saved_on.get("blas", []) if b.startswith("openblas ")]
+    hint = (
+        f"; OPENBLAS_CORETYPE={there[0]} runs that machine's BLAS kernels here"
+        if len(there) == 1 and saved_on.get("blas") != numerics()["blas"]
+        else ""
+    )
+    _say(
+        f"prhea: note: the networks were saved where the arithmetic differs ({differs}): a "
+        f"seed's returns may differ from those measured there{hint}"
+    )
+
+
 def _say_env_kwargs(args: argparse.Namespace, used: dict[str, Any], trained: dict) -> None:
     """A line when p-RHEA plays in the env its networks were trained in because no
     --env-kwargs were given, or in another env than that one."""
@@ -789,6 +810,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     )
     if args.algo == "prhea":
         _say_env_kwargs(args, agent.env_kwargs, agent.trained_env_kwargs)
+        _say_numerics(agent.trained_numerics)
     max_steps = args.max_steps or agent.episode_limit
     episodes, saved = [], []
     planner = _planner_settings(config, agent.population_size)

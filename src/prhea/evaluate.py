@@ -52,6 +52,9 @@ class PlannerAgent:
         # plays in, are needed before the env is made, the weights after
         saved = load_for(checkpoint, env_id) if checkpoint is not None else None
         self.trained_env_kwargs = trained_env_kwargs(saved[0]) if saved else {}
+        self.trained_numerics: dict | None = saved[0].get("numerics") if saved else None
+        """`checkpoint.numerics()` of the machine the networks were saved on (None: RHEA, or
+        a checkpoint from before it was recorded)."""
         if env_kwargs is None:
             env_kwargs = self.trained_env_kwargs
         self.env_id, self.config = env_id, config

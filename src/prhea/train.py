@@ -432,13 +432,8 @@ class Trainer:
             )
         trainer = cls(config, run_dir, threads, learner)
         # after the trainer is made, so that every BLAS it uses is loaded and listed
-        written_on, here = header.get("numerics"), checkpoint.numerics()
-        if written_on is not None and written_on != here:  # (older checkpoints lack it)
-            differs = ", ".join(
-                f"{key} {written_on.get(key)} there, {here[key]} here"
-                for key in here
-                if written_on.get(key) != here[key]
-            )
+        differs = checkpoint.numerics_differ(header.get("numerics"))  # (older ones lack it)
+        if differs is not None:
             warnings.warn(
                 f"{run_dir} was written on a machine whose arithmetic differs ({differs}); "
                 "the resumed run goes on correctly but will not repeat an uninterrupted one "
