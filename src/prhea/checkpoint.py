@@ -74,13 +74,15 @@ def numerics() -> dict[str, Any]:
     return {"machine": platform.machine(), "blas": blas, "numpy_simd": simd}
 
 
-def numerics_differ(saved_on: dict[str, Any] | None) -> str | None:
+def numerics_differ(
+    saved_on: dict[str, Any] | None, here: dict[str, Any] | None = None
+) -> str | None:
     """How `numerics()` of the machine a checkpoint was written on (`saved_on`) differs from
-    this machine's, e.g. "blas openblas Haswell there, openblas SkylakeX here"; None where
-    they match or the checkpoint did not record them."""
+    this machine's (`here`, default `numerics()`), e.g. "blas openblas Haswell there,
+    openblas SkylakeX here"; None where they match or the checkpoint did not record them."""
     if saved_on is None:
         return None
-    here = numerics()
+    here = numerics() if here is None else here
 
     def shown(value: Any) -> str:
         return " ".join(map(str, value)) if isinstance(value, list) else str(value)

@@ -694,13 +694,14 @@ def _say_numerics(saved_on: dict | None) -> None:
     products round otherwise), which a user comparing with the README's numbers must know."""
     from prhea.checkpoint import numerics, numerics_differ
 
-    differs = numerics_differ(saved_on)
+    here = numerics()
+    differs = numerics_differ(saved_on, here)
     if differs is None:
         return
     there = [b.split(" ", 1)[1] for b in saved_on.get("blas", []) if b.startswith("openblas ")]
     hint = (
         f"; OPENBLAS_CORETYPE={there[0]} runs that machine's BLAS kernels here"
-        if len(there) == 1 and saved_on.get("blas") != numerics()["blas"]
+        if len(there) == 1 and saved_on.get("blas") != here["blas"]
         else ""
     )
     _say(
