@@ -48,6 +48,11 @@ def main() -> None:
     parser.add_argument(
         "--trajectory", type=Path, default=root / "rhea-h20/seed0/episodes/episode0.npz"
     )
+    parser.add_argument(
+        "--section",
+        default="VALUE_BY_SPEED",
+        help="the marked section of docs/benchmarks.md that the table replaces",
+    )
     args = parser.parse_args()
     _, arrays = load(args.run)
     size = int(arrays["buffer/size"])
@@ -75,7 +80,9 @@ def main() -> None:
 
     lines = [
         f"Command: `.venv/bin/python benchmarks/value_by_speed.py --run {args.run} "
-        f"--trajectory {args.trajectory}`.",
+        f"--trajectory {args.trajectory}"
+        + ("" if args.section == "VALUE_BY_SPEED" else f" --section {args.section}")
+        + "`.",
         "",
         "| forward speed (m/s) | buffer states | V on them | their targets | episode states "
         "| V on them |",
@@ -83,7 +90,7 @@ def main() -> None:
         *(f"| {shown(lo, hi)} | {cells(lo, hi)} |" for lo, hi in BINS),
     ]
     print("\n".join(lines))
-    write_section("VALUE_BY_SPEED", lines)
+    write_section(args.section, lines)
 
 
 if __name__ == "__main__":

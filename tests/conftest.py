@@ -1,3 +1,7 @@
+import os
+import shutil
+import tempfile
+
 import numpy as np
 import pytest
 
@@ -28,3 +32,28 @@ def reachable_env(env_id: str, seed: int, steps: int):
 @pytest.fixture(params=PAPER_TASKS)
 def env_id(request):
     return request.param
+
+
+# JAX compiles its network initialisers (orthogonal weights: QR, sampling) afresh in every
+# process, about 4 s of CPU per `prhea train` here; the suite starts a hundred such
+# processes. One persistent compilation cache for the run (in-process tests and the
+# subprocesses they start, on every xdist worker) compiles each program once. The cache
+# holds the same executables, so nothing computed changes. Its size limit turns on JAX's
+# file lock, which the workers' concurrent writes need.
+JAX_CACHE = {
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+    "JAX_COMPILATION_CACHE_MAX_SIZE": str(2**30),
+}
+
+
+def pytest_configure(config):
+    if hasattr(config, "workerinput") or "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return  # an xdist worker (its controller made the cache), or the user's own cache
+    config.jax_cache = tempfile.mkdtemp(prefix="prhea-tests-jax-")
+    os.environ.update(JAX_CACHE, JAX_COMPILATION_CACHE_DIR=config.jax_cache)
+
+
+def pytest_unconfigure(config):
+    if getattr(config, "jax_cache", None):
+        shutil.rmtree(config.jax_cache, ignore_errors=True)

@@ -24,11 +24,21 @@ def run_cli(*args):
     )
 
 
-def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path):
-    out = tmp_path / "exp"
+@pytest.fixture(scope="module")
+def tiny_grid(tmp_path_factory):
+    """examples/tiny.toml played once on the local pool, for the tests below to copy: the
+    tests that share it are one xdist group, so that one worker runs the grid once."""
+    out = tmp_path_factory.mktemp("tiny") / "exp"
     result = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out))
     assert result.returncode == 0, result.stderr
-    assert "4/4 jobs done" in result.stderr and "left=0 s" in result.stderr  # progress bar
+    return out, result.stderr
+
+
+@pytest.mark.xdist_group("tiny-grid")
+def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path, tiny_grid):
+    out = tmp_path / "exp"
+    shutil.copytree(tiny_grid[0], out)
+    assert "4/4 jobs done" in tiny_grid[1] and "left=0 s" in tiny_grid[1]  # progress bar
     finished = sorted(out.glob("*/*/seed*/results.json"))
     assert len(finished) == 4  # 1 task x 2 algorithms x 2 seeds
     for path in finished:
@@ -171,14 +181,18 @@ def test_report_of_an_empty_directory_is_one_line(tmp_path):
     assert result.returncode == 2 and "no finished jobs" in result.stderr
 
 
-def test_ray_gives_the_same_results_as_the_local_pool(tmp_path):
+@pytest.mark.xdist_group("tiny-grid")
+def test_ray_gives_the_same_results_as_the_local_pool(tmp_path, tiny_grid):
     pytest.importorskip("ray")
+    shutil.copytree(tiny_grid[0], tmp_path / "local")
+    ray = run_cli(
+        "experiment", str(EXAMPLES / "tiny.toml"), "--out", str(tmp_path / "ray"), "--ray"
+    )
+    assert ray.returncode == 0, ray.stderr
     tables = {}
-    for name, extra in (("local", []), ("ray", ["--ray"])):
+    for name in ("local", "ray"):
         out = tmp_path / name
-        result = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out), *extra)
-        assert result.returncode == 0, result.stderr
-        assert run_cli("report", str(out)).returncode == 0
+        assert run_cli("report", str(out), "--no-videos").returncode == 0
         # all but the wall times: the job-time section and the budget tables' last column
         text = (out / "tables.md").read_text().split("## Job time")[0]
         head, budget = text.split("## Return against simulator budget")

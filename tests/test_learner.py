@@ -3,7 +3,6 @@
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -75,18 +74,24 @@ def test_native_on_a_borrowed_pool_learns_the_same(pool_threads):
     own.close()
 
 
+# Random parameters (the bits compared need no trained or JAX-initialised ones), so the
+# two processes skip JAX's initialisers and their compilation
 WIDE_TILES_PROBE = """
 import hashlib, numpy as np
 from prhea import kernel
 from prhea.learner import NativeLearner
-from prhea.nets import LearnConfig
-from tests.test_learner import problem
+from prhea.nets import LearnConfig, param_shapes
 digest = hashlib.sha256()
+rng = np.random.default_rng(0)
 for obs_dim, action_dim, batch in [(11, 3, 32), (1, 1, 5), (17, 6, 33), (348, 17, 31)]:
-    params, batches = problem(obs_dim, action_dim, batch, updates=20)
+    shapes = param_shapes(obs_dim, action_dim)
+    params = {k: (0.3 * rng.standard_normal(s)).astype(np.float32) for k, s in shapes.items()}
+    obs = rng.standard_normal((20, batch, obs_dim)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (20, batch, action_dim)).astype(np.float32)
+    returns = (3 * rng.standard_normal((20, batch))).astype(np.float32)
     learner = NativeLearner(params, LearnConfig(), kernel.load(), threads=2)
     for _ in range(3):
-        digest.update(np.array(learner.update(*batches)).tobytes())
+        digest.update(np.array(learner.update(obs, actions, returns)).tobytes())
     for name in sorted(learner.params):
         digest.update(learner.params[name].tobytes())
     learner.close()
@@ -98,11 +103,9 @@ print(digest.hexdigest())
 def test_avx512_tiles_give_the_same_bits_as_the_avx2_ones():
     """The learner's matrix products take AVX-512 tiles where the CPU has them; each element
     goes through the same operations as in the 8-float tiles (PRHEA_NO_AVX512 keeps those)."""
-    root = Path(__file__).resolve().parents[1]
     digests = []
     for off in ("", "1"):
-        path = os.pathsep.join(filter(None, [str(root), os.environ.get("PYTHONPATH")]))
-        env = {**os.environ, "PRHEA_NO_AVX512": off, "PYTHONPATH": path}
+        env = {**os.environ, "PRHEA_NO_AVX512": off}
         run = subprocess.run(
             [sys.executable, "-c", WIDE_TILES_PROBE], env=env, capture_output=True, text=True
         )

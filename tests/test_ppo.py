@@ -160,6 +160,17 @@ def test_a_killed_ppo_training_resumes_from_its_last_checkpoint(tmp_path):
     _assert_same_training(whole, killed)
 
 
+def test_a_ppo_training_leaves_nothing_in_the_temp_folder(tmp_path, monkeypatch):
+    import tempfile
+
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))  # SB3 logs to tempdir/SB3-<time>
+    env_id, overrides, _, _ = RESUMED[0]
+    assert train_ppo(env_id, 0, 128, tmp_path / "run", overrides=overrides)
+    assert list(temp.iterdir()) == []
+
+
 def test_a_checkpoint_of_other_settings_is_refused(tmp_path):
     from prhea.checkpoint import CheckpointError
 

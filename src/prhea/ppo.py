@@ -122,9 +122,15 @@ def _build(env_id: str, venv, hp: dict[str, Any], seed: int):
         # the Zoo's InvertedPendulum settings (batch 64 of a 32-step rollout) are its own
         # choice; SB3 warns of them at every construction, across the progress bar
         warnings.filterwarnings("ignore", "You have specified a mini-batch size", UserWarning)
-        return sb3.PPO(
+        model = sb3.PPO(
             "MlpPolicy", venv, seed=seed, device="cpu", verbose=0, policy_kwargs=policy_kwargs, **hp
         )
+    # A logger of our own, writing nowhere: SB3's default makes an empty folder
+    # tempdir/SB3-<time> at every learn() call, and prhea keeps its own progress.csv
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 # PyTorch threads of a PPO training: one, so that a grid's results do not depend on how
