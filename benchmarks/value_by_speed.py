@@ -3,12 +3,13 @@
     .venv/bin/python benchmarks/value_by_speed.py
         [--run experiments/paper-lite/HalfCheetah-v5/prhea-h20/seed2/train]
         [--trajectory experiments/paper-lite/HalfCheetah-v5/rhea-h20/seed0/episodes/episode0.npz]
+        [--section VALUE_BY_SPEED]
 
 The value of the run's last checkpoint (seed 2 is the shipped prior) is read by forward
 speed (observation 8, the torso's x velocity): on the states of its replay buffer, beside
 the targets it regressed on, and on the states of a faster episode (by default RHEA H=20's
 first paper-lite episode), replayed in a fresh `gymnasium.make`. The table goes into the
-VALUE_BY_SPEED section of docs/benchmarks.md.
+`--section` of docs/benchmarks.md (VALUE_BY_SPEED by default).
 """
 
 from __future__ import annotations
