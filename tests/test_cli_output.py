@@ -172,3 +172,33 @@ def test_no_file_cites_a_notes_file_the_repository_lacks():
 
 def test_seeds_fit_in_int64_everywhere():
     assert np.iinfo(np.int64).max == cli.SEED_MAX
+
+
+# JAX (with optax) takes about 2 s of CPU to import here, more than the rest of a command's
+# start-up; only a training (its initial weights, the jax learner) needs it
+WITHOUT_JAX = """
+import sys
+sys.modules["jax"] = sys.modules["optax"] = None  # `import jax` now raises ImportError
+from prhea.cli import main
+code = main(sys.argv[1:])
+assert "jax" not in [m.split(".")[0] for m in sys.modules if sys.modules[m] is not None]
+sys.exit(code)
+"""
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["play", "Hopper-v5", "--algo", "prhea", "--checkpoint", "pretrained", "--max-steps", "2"],
+        ["experiment", "examples/tiny.toml", "--status"],
+        ["bench", "InvertedPendulum-v5", "--states", "1", "--generations", "2", "--no-progress"],
+    ],
+    ids=lambda args: args[0],
+)
+def test_commands_that_never_learn_run_without_jax(tmp_path, args):
+    if args[0] == "experiment":
+        args = [*args, "--out", str(tmp_path / "exp")]
+    run = subprocess.run(
+        [sys.executable, "-c", WITHOUT_JAX, *args], capture_output=True, text=True, cwd=ROOT
+    )
+    assert run.returncode == 0, run.stderr

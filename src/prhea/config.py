@@ -135,3 +135,35 @@ LONG_BUDGET_TASKS = ("Ant-v5", "HalfCheetah-v5", "Humanoid-v5", "Swimmer-v5")
 
 def default_budget(env_id: str) -> int:
     return 50_000_000 if env_id in LONG_BUDGET_TASKS else 10_000_000
+
+
+@dataclass(frozen=True)
+class LearnConfig:
+    """Learning settings of Table IV."""
+
+    learning_rate: float = 3e-3
+    """RMSProp learning rate."""
+    rms_decay: float = 0.99
+    """RMSProp decay factor."""
+    rms_eps: float = 1e-5
+    """RMSProp epsilon."""
+    max_grad_norm: float = 0.5
+    """Gradient clipping by global norm."""
+    batch_size: int = 32
+    """Minibatch size."""
+    updates_per_cycle: int = 50
+    """Training times per cycle NT."""
+
+    def __post_init__(self) -> None:
+        # the command line's ranges (its `_positive_float`, `_probability`), for grids too
+        for name in ("learning_rate", "rms_eps", "max_grad_norm"):
+            if not 0 < getattr(self, name) < math.inf:  # also refuses NaN
+                raise ValueError(
+                    f"{name.replace('_', '-')} must be a finite number > 0, got "
+                    f"{getattr(self, name)}"
+                )
+        if not 0 < self.rms_decay <= 1:
+            raise ValueError(f"rms-decay must be in (0, 1], got {self.rms_decay}")
+        for name in ("batch_size", "updates_per_cycle"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name.replace('_', '-')} must be >= 1")

@@ -17,13 +17,15 @@ from __future__ import annotations
 import ctypes
 import weakref
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from prhea import kernel
-from prhea.config import LEARNERS, LearnerUnavailableError
-from prhea.nets import HIDDEN, LEAK, LearnConfig, Params, make_optimizer, train_steps
+from prhea.config import LEARNERS, LearnConfig, LearnerUnavailableError
+from prhea.mlp import HIDDEN, LEAK
+
+# Parameters by name: float32 arrays, NumPy's or JAX's. This module imports JAX only for a
+# `JaxLearner` (`prhea.nets`), so that commands which never learn start without it.
+Params = dict[str, np.ndarray]
 
 NETWORKS = ("policy", "value")
 # Each network's parameters in the native layout (see _learn.c); log_std only in the policy.
@@ -65,9 +67,11 @@ class JaxLearner(Learner):
     """`nets.train_steps`: the NT updates as one jitted `lax.scan`."""
 
     def __init__(self, params: Params, config: LearnConfig) -> None:
+        from prhea.nets import make_optimizer
+
         super().__init__(params, config)
         self.optimizer = make_optimizer(config)
-        self._params = {k: jnp.asarray(v, jnp.float32) for k, v in params.items()}
+        self._params = _on_jax(params)
         self._state = self.optimizer.init(self._params)
 
     @property
@@ -75,22 +79,35 @@ class JaxLearner(Learner):
         return {k: np.asarray(v) for k, v in self._params.items()}
 
     def mean_squares(self) -> list[np.ndarray]:
+        import jax
+
         return [np.asarray(leaf) for leaf in jax.tree_util.tree_leaves(self._state)]
 
     def load(self, params: Params, mean_squares: list[np.ndarray]) -> None:
-        self._params = {k: jnp.asarray(v, jnp.float32) for k, v in params.items()}
+        import jax
+
+        self._params = _on_jax(params)
         treedef = jax.tree_util.tree_structure(self.optimizer.init(self._params))
         self._state = jax.tree_util.tree_unflatten(
-            treedef, [jnp.asarray(v, jnp.float32) for v in mean_squares]
+            treedef, list(_on_jax(dict(enumerate(mean_squares))).values())
         )
 
     def update(
         self, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray
     ) -> tuple[float, float]:
+        from prhea.nets import train_steps
+
         self._params, self._state, losses = train_steps(
             self.optimizer, self._params, self._state, obs, actions, returns
         )
         return float(losses["policy_loss"]), float(losses["value_loss"])
+
+
+def _on_jax(arrays: dict) -> dict:
+    """The arrays as JAX float32 arrays, under the same keys."""
+    import jax.numpy as jnp
+
+    return {k: jnp.asarray(v, jnp.float32) for k, v in arrays.items()}
 
 
 class LearnJob(ctypes.Structure):

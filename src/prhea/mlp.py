@@ -3,7 +3,7 @@
 `GaussianMLPPolicy` describes one of p-RHEA's closed-loop policies (Section III-B): a
 leaky-ReLU MLP mean, a state-independent std and the noise drawn beforehand. A forward model
 runs it (`ForwardModel.simulate_policy`; the native kernel evaluates it without leaving C),
-and `nets.NumpyNets` builds it from network parameters. It depends on numpy alone, so that
+and `NumpyNets` builds it from network parameters. It depends on numpy alone, so that
 `nets` and `learner` need nothing from `prhea.sim`.
 """
 
@@ -54,9 +54,28 @@ class GaussianMLPPolicy:
 
 def mlp_forward(layers: Layers, x: np.ndarray, leak: float) -> np.ndarray:
     """A leaky-ReLU MLP in numpy: `layers` = ((W1, b1), ...), a leaky ReLU after all but the
-    last. `GaussianMLPPolicy`'s Python path and `nets.NumpyNets` both evaluate through it."""
+    last. `GaussianMLPPolicy`'s Python path and `NumpyNets` both evaluate through it."""
     for i, (w, b) in enumerate(layers):
         x = x @ w + b
         if i < len(layers) - 1:
             x = np.where(x > 0, x, leak * x)
     return x
+
+
+class NumpyNets:
+    """The networks evaluated in numpy float64, for the planner's small batches."""
+
+    def __init__(self, params: dict[str, np.ndarray]) -> None:
+        self.params = {k: np.asarray(v, dtype=np.float64) for k, v in params.items()}
+        self.std = np.exp(self.params["policy/log_std"])
+        self.layers = {
+            net: tuple((self.params[f"{net}/w{i}"], self.params[f"{net}/b{i}"]) for i in (1, 2, 3))
+            for net in ("policy", "value")
+        }
+        """Each net's ((W1, b1), (W2, b2), (W3, b3)), as `GaussianMLPPolicy` takes them."""
+
+    def policy_mean(self, obs: np.ndarray) -> np.ndarray:
+        return mlp_forward(self.layers["policy"], obs, LEAK)
+
+    def value(self, obs: np.ndarray) -> np.ndarray:
+        return mlp_forward(self.layers["value"], obs, LEAK)[..., 0]

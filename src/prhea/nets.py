@@ -13,57 +13,27 @@ step in C by default, tested against this one.
 
 Parameters are a flat dict of float32 arrays named like `policy/w1`, so that a checkpoint
 (`prhea.checkpoint`) stores them as named arrays. The planner evaluates the networks in numpy
-(`NumpyNets`), which is faster than a jitted call for its batches of about 20 states.
+(`prhea.mlp.NumpyNets`), which is faster than a jitted call for its batches of about 20
+states. This is the only module of prhea that imports JAX at its top (`LearnConfig` lives in
+`prhea.config`, re-exported here): a command that never learns starts without JAX, whose
+import costs about 2 s of CPU.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
-from prhea.mlp import HIDDEN, LEAK, mlp_forward, param_shapes  # noqa: F401 (HIDDEN: re-exported)
+from prhea.config import LearnConfig
+from prhea.mlp import HIDDEN, LEAK, NumpyNets, param_shapes  # noqa: F401 (re-exported)
 
 Params = dict[str, jax.Array]
 
 LOG_2PI = math.log(2 * math.pi)
-
-
-@dataclass(frozen=True)
-class LearnConfig:
-    """Learning settings of Table IV."""
-
-    learning_rate: float = 3e-3
-    """RMSProp learning rate."""
-    rms_decay: float = 0.99
-    """RMSProp decay factor."""
-    rms_eps: float = 1e-5
-    """RMSProp epsilon."""
-    max_grad_norm: float = 0.5
-    """Gradient clipping by global norm."""
-    batch_size: int = 32
-    """Minibatch size."""
-    updates_per_cycle: int = 50
-    """Training times per cycle NT."""
-
-    def __post_init__(self) -> None:
-        # the command line's ranges (its `_positive_float`, `_probability`), for grids too
-        for name in ("learning_rate", "rms_eps", "max_grad_norm"):
-            if not 0 < getattr(self, name) < math.inf:  # also refuses NaN
-                raise ValueError(
-                    f"{name.replace('_', '-')} must be a finite number > 0, got "
-                    f"{getattr(self, name)}"
-                )
-        if not 0 < self.rms_decay <= 1:
-            raise ValueError(f"rms-decay must be in (0, 1], got {self.rms_decay}")
-        for name in ("batch_size", "updates_per_cycle"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name.replace('_', '-')} must be >= 1")
 
 
 def init_params(key: jax.Array, obs_dim: int, action_dim: int) -> Params:
@@ -144,22 +114,3 @@ def train_steps(
 
     (params, opt_state), terms = jax.lax.scan(update, (params, opt_state), (obs, actions, returns))
     return params, opt_state, jax.tree.map(jnp.mean, terms)
-
-
-class NumpyNets:
-    """The networks evaluated in numpy float64, for the planner's small batches."""
-
-    def __init__(self, params: Params) -> None:
-        self.params = {k: np.asarray(v, dtype=np.float64) for k, v in params.items()}
-        self.std = np.exp(self.params["policy/log_std"])
-        self.layers = {
-            net: tuple((self.params[f"{net}/w{i}"], self.params[f"{net}/b{i}"]) for i in (1, 2, 3))
-            for net in ("policy", "value")
-        }
-        """Each net's ((W1, b1), (W2, b2), (W3, b3)), as `GaussianMLPPolicy` takes them."""
-
-    def policy_mean(self, obs: np.ndarray) -> np.ndarray:
-        return mlp_forward(self.layers["policy"], obs, LEAK)
-
-    def value(self, obs: np.ndarray) -> np.ndarray:
-        return mlp_forward(self.layers["value"], obs, LEAK)[..., 0]

@@ -6,8 +6,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from prhea.mlp import GaussianMLPPolicy
-from prhea.nets import LEAK, NumpyNets, Params
+from prhea.mlp import LEAK, GaussianMLPPolicy, NumpyNets
 from prhea.sim import ForwardModel, Rollout, SimState
 
 
@@ -24,7 +23,7 @@ class LearnedPrior:
 
     def __init__(
         self,
-        params: Params,
+        params: dict[str, np.ndarray],
         rng: np.random.Generator,
         value_active: Callable[[], bool] = lambda: True,
     ) -> None:
@@ -32,7 +31,7 @@ class LearnedPrior:
         self.rng = rng
         self.value_active = value_active
 
-    def update(self, params: Params) -> None:
+    def update(self, params: dict[str, np.ndarray]) -> None:
         """Use new network parameters (after a learning step)."""
         self.nets = NumpyNets(params)
 

@@ -31,19 +31,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 from gymnasium.wrappers import TimeLimit
 
 from prhea import checkpoint
 from prhea.buffer import ReplayBuffer
-from prhea.config import MemoryBoundError, PlannerConfig, default_budget
+from prhea.config import LearnConfig, MemoryBoundError, PlannerConfig, default_budget
 from prhea.events import ScalarWriter
 from prhea.files import atomic_write_bytes, directory_kind, keep_rows, save_png
 from prhea.learner import make_learner
 from prhea.locks import DirectoryLock
-from prhea.mlp import mlp_forward
-from prhea.nets import LEAK, LearnConfig, init_params
+from prhea.mlp import LEAK, mlp_forward
 from prhea.planner import Planner, PlanResult, available_memory
 from prhea.play import check_reward, episode_limit
 from prhea.prior import LearnedPrior
@@ -275,6 +273,12 @@ class Trainer:
         threads: int | None = None,
         learner: str = "auto",
     ) -> None:
+        # JAX (the initial weights) is imported here, not with the module: the commands that
+        # only read a TrainConfig (a grid's checks, `prhea experiment --status`) skip it
+        import jax
+
+        from prhea.nets import init_params
+
         self.config = config
         self.run_dir = Path(run_dir)
         self.env = make_env(config.env_id, **config.env_kwargs)
