@@ -85,11 +85,12 @@ class JaxLearner(Learner):
 
     def load(self, params: Params, mean_squares: list[np.ndarray]) -> None:
         import jax
+        import jax.numpy as jnp
 
         self._params = _on_jax(params)
         treedef = jax.tree_util.tree_structure(self.optimizer.init(self._params))
         self._state = jax.tree_util.tree_unflatten(
-            treedef, list(_on_jax(dict(enumerate(mean_squares))).values())
+            treedef, [jnp.asarray(v, jnp.float32) for v in mean_squares]
         )
 
     def update(

@@ -4,7 +4,8 @@
 leaky-ReLU MLP mean, a state-independent std and the noise drawn beforehand. A forward model
 runs it (`ForwardModel.simulate_policy`; the native kernel evaluates it without leaving C),
 and `NumpyNets` builds it from network parameters. It depends on numpy alone, so that
-`nets` and `learner` need nothing from `prhea.sim`.
+`nets` and `learner` need nothing from `prhea.sim`, and the planner's prior (`prhea.prior`)
+nothing from JAX.
 """
 
 from __future__ import annotations
