@@ -6,7 +6,8 @@ EPISODE is a trajectory `.npz` (a finished grid episode, `prhea play --save-traj
 or a grid's `episodeI.partial.npz` (an episode under way). The actions are replayed in a
 fresh `gymnasium.make` from the episode's reset seed, and each window of steps reports the
 mean reward, the forward speed and the root's pitch (qpos[2], in turns) at its end, the
-largest joint speed in it, and the warnings MuJoCo raised. Made for issue #10's RHEA H=50
+largest |qvel| in it (the root's slides included, so m/s and rad/s alike), and the
+warnings MuJoCo raised. Made for issue #10's RHEA H=50
 on HalfCheetah-v5, whose planner drives the body past what the physics holds.
 """
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -65,6 +67,11 @@ def main() -> None:
             break
     env.close()
     replayed = float(np.sum(rewards))
+    if len(rewards) != len(actions):
+        print(
+            f"the replay ended after {len(rewards)} of the episode's {len(actions)} steps",
+            file=sys.stderr,
+        )
     lines = [
         f"Command: `.venv/bin/python benchmarks/planar_physics.py {args.episode}"
         + (f" --window {args.window}" if args.window != 100 else "")
@@ -76,7 +83,7 @@ def main() -> None:
         f"{float(np.sum(saved[: len(rewards)]))!r}).",
         "",
         "| steps | mean reward | return so far | forward speed at the end (m/s) "
-        "| root pitch at the end (turns) | largest joint speed | MuJoCo warnings |",
+        "| root pitch at the end (turns) | largest abs(qvel) | MuJoCo warnings |",
         "|---|---|---|---|---|---|---|",
         *rows,
     ]

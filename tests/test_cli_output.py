@@ -178,10 +178,9 @@ def test_seeds_fit_in_int64_everywhere():
 # start-up; only a training (its initial weights, the jax learner) needs it
 WITHOUT_JAX = """
 import sys
-sys.modules["jax"] = sys.modules["optax"] = None  # `import jax` now raises ImportError
 from prhea.cli import main
 code = main(sys.argv[1:])
-assert "jax" not in [m.split(".")[0] for m in sys.modules if sys.modules[m] is not None]
+assert not {"jax", "optax"} & set(sys.modules), "the command imported JAX"
 sys.exit(code)
 """
 
@@ -192,12 +191,13 @@ sys.exit(code)
         ["play", "Hopper-v5", "--algo", "prhea", "--checkpoint", "pretrained", "--max-steps", "2"],
         ["experiment", "examples/tiny.toml", "--status"],
         ["bench", "InvertedPendulum-v5", "--states", "1", "--generations", "2", "--no-progress"],
+        ["report", "experiments/small", "--no-videos", "--no-progress"],
     ],
     ids=lambda args: args[0],
 )
 def test_commands_that_never_learn_run_without_jax(tmp_path, args):
-    if args[0] == "experiment":
-        args = [*args, "--out", str(tmp_path / "exp")]
+    if args[0] in ("experiment", "report"):  # (the report of a committed grid, written aside)
+        args = [*args, "--out", str(tmp_path / "out")]
     run = subprocess.run(
         [sys.executable, "-c", WITHOUT_JAX, *args], capture_output=True, text=True, cwd=ROOT
     )

@@ -2,6 +2,7 @@
 
 import contextlib
 import csv
+import importlib.util
 import json
 import math
 import os
@@ -182,8 +183,8 @@ def test_report_of_an_empty_directory_is_one_line(tmp_path):
 
 
 @pytest.mark.xdist_group("tiny-grid")
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed")
 def test_ray_gives_the_same_results_as_the_local_pool(tmp_path, tiny_grid):
-    pytest.importorskip("ray")
     shutil.copytree(tiny_grid[0], tmp_path / "local")
     ray = run_cli(
         "experiment", str(EXAMPLES / "tiny.toml"), "--out", str(tmp_path / "ray"), "--ray"

@@ -75,12 +75,13 @@ def test_native_on_a_borrowed_pool_learns_the_same(pool_threads):
 
 
 # Random parameters (the bits compared need no trained or JAX-initialised ones), so the
-# two processes skip JAX's initialisers and their compilation
+# two processes skip JAX (its import and its initialisers' compilation)
 WIDE_TILES_PROBE = """
 import hashlib, numpy as np
 from prhea import kernel
 from prhea.learner import NativeLearner
-from prhea.nets import LearnConfig, param_shapes
+from prhea.config import LearnConfig
+from prhea.mlp import param_shapes
 digest = hashlib.sha256()
 rng = np.random.default_rng(0)
 for obs_dim, action_dim, batch in [(11, 3, 32), (1, 1, 5), (17, 6, 33), (348, 17, 31)]:

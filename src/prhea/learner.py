@@ -21,11 +21,10 @@ import numpy as np
 
 from prhea import kernel
 from prhea.config import LEARNERS, LearnConfig, LearnerUnavailableError
-from prhea.mlp import HIDDEN, LEAK
+from prhea.mlp import HIDDEN, LEAK, Params
 
-# Parameters by name: float32 arrays, NumPy's or JAX's. This module imports JAX only for a
-# `JaxLearner` (`prhea.nets`), so that commands which never learn start without it.
-Params = dict[str, np.ndarray]
+# This module imports JAX only for a `JaxLearner` (`prhea.nets`), so that commands which
+# never learn start without it.
 
 NETWORKS = ("policy", "value")
 # Each network's parameters in the native layout (see _learn.c); log_std only in the policy.

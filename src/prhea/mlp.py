@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 Layers = tuple[tuple[np.ndarray, np.ndarray], ...]
+# Network parameters by name (`policy/w1`, ...): float32 arrays, NumPy's or JAX's
+Params = dict[str, np.ndarray]
 
 HIDDEN = 128  # units in each of the two hidden layers of both networks
 LEAK = 0.2  # the leaky ReLU's negative slope
@@ -66,7 +68,7 @@ def mlp_forward(layers: Layers, x: np.ndarray, leak: float) -> np.ndarray:
 class NumpyNets:
     """The networks evaluated in numpy float64, for the planner's small batches."""
 
-    def __init__(self, params: dict[str, np.ndarray]) -> None:
+    def __init__(self, params: Params) -> None:
         self.params = {k: np.asarray(v, dtype=np.float64) for k, v in params.items()}
         self.std = np.exp(self.params["policy/log_std"])
         self.layers = {

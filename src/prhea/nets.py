@@ -31,7 +31,7 @@ import optax
 from prhea.config import LearnConfig
 from prhea.mlp import HIDDEN, LEAK, NumpyNets, param_shapes  # noqa: F401 (re-exported)
 
-Params = dict[str, jax.Array]
+Params = dict[str, jax.Array]  # `prhea.mlp.Params`, as JAX holds them
 
 LOG_2PI = math.log(2 * math.pi)
 

@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from prhea.mlp import LEAK, GaussianMLPPolicy, NumpyNets
+from prhea.mlp import LEAK, GaussianMLPPolicy, NumpyNets, Params
 from prhea.sim import ForwardModel, Rollout, SimState
 
 
@@ -23,7 +23,7 @@ class LearnedPrior:
 
     def __init__(
         self,
-        params: dict[str, np.ndarray],
+        params: Params,
         rng: np.random.Generator,
         value_active: Callable[[], bool] = lambda: True,
     ) -> None:
@@ -31,7 +31,7 @@ class LearnedPrior:
         self.rng = rng
         self.value_active = value_active
 
-    def update(self, params: dict[str, np.ndarray]) -> None:
+    def update(self, params: Params) -> None:
         """Use new network parameters (after a learning step)."""
         self.nets = NumpyNets(params)
 
