@@ -68,6 +68,30 @@ def test_resume_equals_uninterrupted(tmp_path, settings):
     assert list((tmp_path / "straight" / "tb").glob("events.out.tfevents.*"))
 
 
+def test_a_new_run_starts_from_the_seeds_weights_and_a_resume_draws_none(tmp_path, monkeypatch):
+    import jax
+
+    from prhea import nets
+
+    config = TrainConfig(**TINY)
+    trainer = Trainer.create(config, tmp_path / "run", threads=1)
+    drawn = nets.init_params(jax.random.key(config.seed), trainer.obs_dim, trainer.action_dim)
+    for name, value in drawn.items():
+        np.testing.assert_array_equal(trainer.params[name], np.asarray(value), err_msg=name)
+    trainer.run(stop_after_cycles=2)
+    saved = {k: v.copy() for k, v in trainer.params.items()}
+    trainer.close()
+
+    def no_draw(*args):
+        raise AssertionError("a resume drew initial weights")
+
+    monkeypatch.setattr(nets, "init_params", no_draw)  # the checkpoint's replace them
+    resumed = Trainer.resume(tmp_path / "run", threads=1)
+    for name, value in saved.items():
+        np.testing.assert_array_equal(resumed.params[name], value, err_msg=name)
+    resumed.close()
+
+
 def test_curve_marks_where_learning_starts(tmp_path):
     # the end of the last episode before the buffer held replay_start samples (the first
     # episode of this run lasts 144 steps)

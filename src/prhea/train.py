@@ -41,7 +41,7 @@ from prhea.events import ScalarWriter
 from prhea.files import atomic_write_bytes, directory_kind, keep_rows, save_png
 from prhea.learner import make_learner
 from prhea.locks import DirectoryLock
-from prhea.mlp import LEAK, mlp_forward
+from prhea.mlp import LEAK, mlp_forward, param_shapes
 from prhea.planner import Planner, PlanResult, available_memory
 from prhea.play import check_reward, episode_limit
 from prhea.prior import LearnedPrior
@@ -272,13 +272,12 @@ class Trainer:
         run_dir: Path,
         threads: int | None = None,
         learner: str = "auto",
+        *,
+        fresh: bool = True,
     ) -> None:
-        # JAX (the initial weights) is imported here, not with the module: the commands that
-        # only read a TrainConfig (a grid's checks, `prhea experiment --status`) skip it
-        import jax
-
-        from prhea.nets import init_params
-
+        """`fresh=False` (`resume`) skips drawing the initial weights, which the checkpoint's
+        replace: JAX compiles their initialisers afresh in every process (2.1 of the 4.6 s
+        of CPU that resuming a finished run took here, docs/benchmarks.md)."""
         self.config = config
         self.run_dir = Path(run_dir)
         self.env = make_env(config.env_id, **config.env_kwargs)
@@ -289,7 +288,17 @@ class Trainer:
         self.planner_rng, self.policy_rng, self.batch_rng = (
             np.random.default_rng(s) for s in seeds
         )
-        params = init_params(jax.random.key(config.seed), self.obs_dim, self.action_dim)
+        if fresh:
+            # JAX is imported here, not with the module: the commands that only read a
+            # TrainConfig (a grid's checks, `prhea experiment --status`) skip it
+            import jax
+
+            from prhea.nets import init_params
+
+            params = init_params(jax.random.key(config.seed), self.obs_dim, self.action_dim)
+        else:  # placeholders of the right shapes, which `_load_state` overwrites
+            shapes = param_shapes(self.obs_dim, self.action_dim)
+            params = {name: np.zeros(shape, np.float32) for name, shape in shapes.items()}
         try:
             self.learner = make_learner(
                 params,
@@ -434,7 +443,7 @@ class Trainer:
                 "the resumed run will not repeat an uninterrupted one exactly",
                 stacklevel=2,
             )
-        trainer = cls(config, run_dir, threads, learner)
+        trainer = cls(config, run_dir, threads, learner, fresh=False)
         # after the trainer is made, so that every BLAS it uses is loaded and listed
         differs = checkpoint.numerics_differ(header.get("numerics"))  # (older ones lack it)
         if differs is not None:
