@@ -7,8 +7,8 @@ or a grid's `episodeI.partial.npz` (an episode under way). The actions are repla
 fresh `gymnasium.make` from the episode's reset seed, and each window of steps reports the
 mean reward, the forward speed and the root's pitch (qpos[2], in turns) at its end, the
 largest |qvel| in it (the root's slides included, so m/s and rad/s alike), and the
-warnings MuJoCo raised. Made for issue #10's RHEA H=50
-on HalfCheetah-v5, whose planner drives the body past what the physics holds.
+warnings MuJoCo raised. Made for issue #10's RHEA H=50 on HalfCheetah-v5, whose planner
+drives the body past what the physics holds.
 """
 
 from __future__ import annotations

@@ -35,11 +35,11 @@ def env_id(request):
 
 
 # JAX compiles its network initialisers (orthogonal weights: QR, sampling) afresh in every
-# process, about 4 s of CPU per `prhea train` here; the suite starts a hundred such
-# processes. One persistent compilation cache for the run (in-process tests and the
-# subprocesses they start, on every xdist worker) compiles each program once. The cache
-# holds the same executables, so nothing computed changes. Its size limit turns on JAX's
-# file lock, which the workers' concurrent writes need.
+# process, a few seconds of CPU per new training here, and the suite starts dozens of them.
+# One persistent compilation cache for the run (in-process tests and the subprocesses they
+# start, on every xdist worker) compiles each program once. The cache holds the same
+# executables, so nothing computed changes. Its size limit turns on JAX's file lock, which
+# the workers' concurrent writes need.
 JAX_CACHE = {
     "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
     "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
