@@ -179,7 +179,10 @@ def test_seeds_fit_in_int64_everywhere():
 WITHOUT_JAX = """
 import sys
 from prhea.cli import main
-code = main(sys.argv[1:])
+try:
+    code = main(sys.argv[1:])
+except SystemExit as stop:  # argparse's own refusals
+    code = stop.code
 assert not {"jax", "optax"} & set(sys.modules), "the command imported JAX"
 sys.exit(code)
 """
@@ -192,13 +195,16 @@ sys.exit(code)
         ["experiment", "examples/tiny.toml", "--status"],
         ["bench", "InvertedPendulum-v5", "--states", "1", "--generations", "2", "--no-progress"],
         ["report", "experiments/small", "--no-videos", "--no-progress"],
+        # a refused training: its options are checked before JAX loads
+        ["train", "InvertedPendulum-v5", "--temperature", "0.5"],
     ],
     ids=lambda args: args[0],
 )
 def test_commands_that_never_learn_run_without_jax(tmp_path, args):
-    if args[0] in ("experiment", "report"):  # (the report of a committed grid, written aside)
+    if args[0] in ("experiment", "report", "train"):  # (a committed grid's report goes aside)
         args = [*args, "--out", str(tmp_path / "out")]
     run = subprocess.run(
         [sys.executable, "-c", WITHOUT_JAX, *args], capture_output=True, text=True, cwd=ROOT
     )
-    assert run.returncode == 0, run.stderr
+    assert run.returncode == (2 if args[0] == "train" else 0), run.stderr
+    assert "imported JAX" not in run.stderr

@@ -1360,7 +1360,8 @@ def _check_resume_options(args: argparse.Namespace) -> None:
 # KeyboardInterrupt inside MuJoCo's C++ bindings while they load aborts the process.
 COMMAND_MODULES = {
     "play": ("prhea.evaluate", "prhea.play"),
-    "train": ("prhea.train", "prhea.nets"),  # prhea.nets: JAX, for the initial weights
+    # (JAX, for a new run's initial weights, loads inside `Trainer`, under `_held_stops`)
+    "train": ("prhea.train",),
     "experiment": ("prhea.experiment", "prhea.jobs"),
     "report": ("prhea.report",),
     "bench": ("prhea.bench",),
