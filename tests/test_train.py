@@ -13,7 +13,7 @@ import pytest
 
 from prhea import checkpoint
 from prhea.optim import OPTIMIZERS
-from prhea.train import PROGRESS_COLUMNS, TrainConfig, Trainer, learning_start
+from prhea.train import PROGRESS_COLUMNS, TrainConfig, Trainer, learning_start, n_step_returns
 
 TINY = dict(
     env_id="InvertedPendulum-v5",
@@ -45,6 +45,7 @@ def progress_rows(run_dir):
 OPTIMIZER_SETTINGS = [{"optimizer": name} for name in OPTIMIZERS] + [
     {"optimizer": "icem", "knots": 4, "interpolation": "cubic"},
     {"optimizer": "cmaes", "value_target_tau": 0.1},  # the lagged value is checkpointed
+    {"optimizer": "cmaes", "value_target_steps": 7},  # and the steps waiting for targets
 ]
 
 
@@ -162,6 +163,80 @@ def test_a_lagged_value_target_bootstraps_the_targets_from_its_own_network(tmp_p
         trainer.close()
 
 
+def test_n_step_returns_cut_their_window_at_the_episodes_end():
+    rewards = np.array([1.0, 2.0, 3.0, 4.0])
+    tail = np.array([10.0, 20.0, 30.0, 40.0])
+    # window 2, gamma 0.5, scale 0.1: R_i = 0.1 (r_i + 0.5 r_{i+1}) + 0.25 tail_i, and the
+    # last one sees a single reward before the end
+    got = n_step_returns(rewards, 4, 2, tail, 0.5, 0.1)
+    want = [0.1 * (1 + 1) + 2.5, 0.1 * (2 + 1.5) + 5.0, 0.1 * (3 + 2) + 7.5, 0.1 * 4 + 20.0]
+    np.testing.assert_allclose(got, want)
+    np.testing.assert_allclose(n_step_returns(rewards, 1, 10, np.zeros(1), 1.0, 1.0), [10.0])
+
+
+def test_n_step_targets_are_the_executed_rewards_until_the_value_plans(tmp_path):
+    # Hopper falls within a few dozen steps with fresh networks: the first episode's samples
+    # enter the buffer at its end, each with the discounted sum of the rewards the env paid
+    # over the next N steps, cut at the fall (the value is not in use yet: no bootstrap)
+    config = TrainConfig(
+        **{**TINY, "env_id": "Hopper-v5", "replay_start": 500}, value_target_steps=6
+    )
+    trainer = Trainer.create(config, tmp_path / "run", threads=1)
+    paid = []
+    step = trainer.env.step
+
+    def recording_step(action):
+        out = step(action)
+        paid.append(out[1])
+        return out
+
+    trainer.env.step = recording_step
+    try:
+        while trainer.counters.episodes == 0:
+            trainer._cycle()
+            if trainer.counters.episodes == 0:  # the last N - 1 steps wait for their window
+                assert len(trainer.buffer) == max(0, len(paid) - 5)
+                assert len(trainer.pending.rewards) == len(paid) - len(trainer.buffer)
+        assert len(trainer.buffer) == len(paid) and len(trainer.pending.rewards) == 0
+        rewards = np.array(paid)
+        want = [
+            0.1 * sum(config.gamma**k * r for k, r in enumerate(rewards[i : i + 6]))
+            for i in range(len(rewards))
+        ]
+        np.testing.assert_allclose(trainer.buffer.returns[: len(paid)], want, rtol=1e-6)
+    finally:
+        trainer.close()
+
+
+def test_n_step_targets_bootstrap_from_the_value_of_the_state_reached(tmp_path):
+    config = TrainConfig(**{**TINY, "replay_start": 0}, value_target_steps=3)
+    trainer = Trainer.create(config, tmp_path / "run", threads=1)
+    try:
+        rng = np.random.default_rng(0)
+        obs, actions = rng.normal(size=(5, trainer.obs_dim)), rng.normal(size=(5, 1))
+        rewards, next_obs = rng.normal(size=5), rng.normal(size=trainer.obs_dim)
+        trainer.pending = trainer.pending.extend(obs, actions, rewards)
+        trainer._store_n_step(next_obs, None)  # windows of 3 done for steps 0, 1 and 2
+        assert len(trainer.buffer) == 3 and len(trainer.pending.rewards) == 2
+        states = np.concatenate([obs, next_obs[None]])[[3, 4, 5]]
+        values = trainer.prior.nets.value(states)
+        g = config.gamma
+        want = [
+            0.1 * (rewards[i] + g * rewards[i + 1] + g**2 * rewards[i + 2]) + g**3 * values[i]
+            for i in range(3)
+        ]
+        np.testing.assert_allclose(trainer.buffer.returns[:3], want, rtol=1e-6)
+        # at a terminal state the two steps left get no bootstrap for the windows it cuts
+        trainer._store_n_step(next_obs, "terminated")
+        r3, r4 = rewards[3], rewards[4]
+        np.testing.assert_allclose(
+            trainer.buffer.returns[3:5], [0.1 * (r3 + g * r4), 0.1 * r4], rtol=1e-6
+        )
+        assert len(trainer.pending.rewards) == 0
+    finally:
+        trainer.close()
+
+
 def test_training_episodes_end_at_the_envs_own_time_limit(tmp_path):
     # a task made with a 30-step TimeLimit (a user's own env, say) trains 30-step episodes,
     # not the paper's 1000; an explicit max_episode_steps still wins
@@ -274,6 +349,7 @@ def test_sigterm_checkpoints_and_exits_130(tmp_path):
         (["train", "Hopper-v5", "--budget", "0"], "--budget"),
         (["train", "Hopper-v5", "--value-target-tau", "0"], "--value-target-tau"),
         (["train", "Hopper-v5", "--value-target-tau", "1.5"], "--value-target-tau"),
+        (["train", "Hopper-v5", "--value-target-steps", "0"], "--value-target-steps"),
         # each of the 50 updates a cycle would cost more than the whole buffer
         (["train", "Hopper-v5", "--batch-size", "30000"], "must be at most the buffer size"),
         (["train", "--resume", "/nonexistent/run"], "config.json"),

@@ -508,6 +508,17 @@ def build_parser() -> argparse.ArgumentParser:
         "states the value overrates, which can make the value diverge (Walker2d, Swimmer: "
         "docs/benchmarks.md). Default: none, the paper's targets",
     )
+    group.add_argument(
+        "--value-target-steps",
+        type=_at_least(1),
+        default=None,
+        metavar="N",
+        help="not in the paper: value targets are the n-step returns of the executed steps, "
+        "bootstrapped from V at the state the agent reached N steps later, instead of the "
+        "plan's return bootstrapped from the V(s_L) that planning maximised; against the "
+        "planner's pull toward states the value overrates (Swimmer, HalfCheetah: "
+        "docs/benchmarks.md). Default: none, the paper's targets",
+    )
 
     experiment = sub.add_parser(
         "experiment",
@@ -977,6 +988,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         max_grad_norm=args.max_grad_norm,
         max_episode_steps=args.max_episode_steps,
         value_target_tau=args.value_target_tau,
+        value_target_steps=args.value_target_steps,
         checkpoint_every_cycles=args.checkpoint_every,
         checkpoint_every_minutes=args.checkpoint_minutes,
     )

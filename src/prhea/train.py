@@ -136,6 +136,14 @@ class TrainConfig:
     the value network instead, moved toward the learned one by this fraction after each
     learning cycle, while planning scores with the learned one (a second estimator, as in
     double Q-learning, against the planner's bias toward states V overrates)."""
+    value_target_steps: int | None = None
+    """Not in the paper. None: the value targets are the returns of the executed plan
+    (Algorithm 1, line 18), bootstrapped from the V(s_L) that planning maximised. N: the
+    n-step returns of what the env executed, R_t = sum_{k<N} gamma^k c r_{t+k} + gamma^N
+    V(s_{t+N}), with V at the state the agent actually reached N steps later (as MuZero's
+    value targets); a sample enters the buffer once its N steps are done. At an episode's
+    end the window is cut: no bootstrap after a terminal state, V of the last state after a
+    time limit. With `value_target_tau` the bootstrap is the lagged network's."""
 
     def __post_init__(self) -> None:
         if self.budget < 0:
@@ -160,6 +168,8 @@ class TrainConfig:
             )
         if self.value_target_tau is not None and not 0 < self.value_target_tau <= 1:
             raise ValueError(f"value-target-tau must be in (0, 1], got {self.value_target_tau}")
+        if self.value_target_steps is not None and self.value_target_steps < 1:
+            raise ValueError(f"value-target-steps must be >= 1, got {self.value_target_steps}")
         self.planner_config()  # validates the planner settings
         self.learn_config()  # and the learner's
 
@@ -340,6 +350,9 @@ class Trainer:
         self.target_value: dict[str, np.ndarray] | None = None
         if config.value_target_tau is not None:
             self.target_value = _value_params(self.learner.params)
+        # `value_target_steps`: the episode's executed steps whose n-step target is not
+        # known yet (observations, actions, rewards), which enter the buffer later
+        self.pending = _Pending.empty(self.obs_dim, self.action_dim)
 
     @property
     def params(self) -> dict[str, np.ndarray]:
@@ -530,13 +543,12 @@ class Trainer:
         c, cfg = self.counters, self.config
         data = self.env.unwrapped.data
         plan = self.planner.plan(self.model.capture(data))
-        returns = self._value_targets(plan)
         c.sim_steps += plan.sim_steps
         c.cycles += 1
         steps = max(1, plan.length // 2)
         observations = []
         executed = 0
-        episode_over = False
+        episode_over = terminated = False
         for t in range(steps):
             observations.append(self.model.observation(self.model.capture(data)))
             _, reward, terminated, _, _ = self.env.step(plan.actions[t])
@@ -548,7 +560,15 @@ class Trainer:
             if terminated or c.episode_length >= self.episode_steps:
                 episode_over = True
                 break
-        self.buffer.add(np.array(observations), plan.actions[:executed], returns[:executed])
+        if cfg.value_target_steps is None:
+            returns = self._value_targets(plan)
+            self.buffer.add(np.array(observations), plan.actions[:executed], returns[:executed])
+        else:
+            self.pending = self.pending.extend(
+                np.array(observations), plan.actions[:executed], plan.rewards[:executed]
+            )
+            end = ("terminated" if terminated else "truncated") if episode_over else None
+            self._store_n_step(self.model.observation(self.model.capture(data)), end)
         if episode_over:
             self._end_episode()
         else:
@@ -562,10 +582,38 @@ class Trainer:
         after a terminal state, nor before the value enters the fitness)."""
         if self.target_value is None or plan.terminated or not self.prior.value_active():
             return plan.returns
+        final_value = float(self._lagged_value(plan.final_obs[None])[0])
+        return self.planner.returns(plan.rewards[: plan.length], final_value)
+
+    def _lagged_value(self, obs: np.ndarray) -> np.ndarray:
         t = self.target_value
         layers = tuple((t[f"value/w{i}"], t[f"value/b{i}"]) for i in (1, 2, 3))
-        final_value = float(mlp_forward(layers, plan.final_obs[None], LEAK)[0, 0])
-        return self.planner.returns(plan.rewards[: plan.length], final_value)
+        return mlp_forward(layers, obs, LEAK)[:, 0]
+
+    def _store_n_step(self, next_obs: np.ndarray, end: str | None) -> None:
+        """`value_target_steps`: move the pending steps whose N-step window is complete
+        (all of them at an episode's `end`, "terminated" or "truncated") into the buffer with
+        their targets; `next_obs` is the state reached after the last executed step."""
+        cfg, pending = self.config, self.pending
+        n, window = len(pending.rewards), cfg.value_target_steps
+        count = n if end is not None else max(0, n - window + 1)
+        if count == 0:
+            return
+        starts = np.arange(count)
+        ends = np.minimum(starts + window, n)  # the state each target bootstraps from
+        states = np.concatenate([pending.obs, next_obs[None]])[ends]
+        tail = np.zeros(count)
+        if self.prior.value_active():  # as the paper's targets: V only once it plans
+            tail = (
+                self._lagged_value(states)
+                if self.target_value is not None
+                else self.prior.nets.value(states)
+            )
+            if end == "terminated":
+                tail[ends == n] = 0.0
+        targets = n_step_returns(pending.rewards, count, window, tail, cfg.gamma, cfg.reward_scale)
+        self.buffer.add(pending.obs[:count], pending.actions[:count], targets)
+        self.pending = pending.drop(count)
 
     def _learn(self) -> None:
         cfg, c = self.config, self.counters
@@ -652,6 +700,8 @@ class Trainer:
         arrays.update({f"planner/{k}": v for k, v in self.planner.state_arrays().items()})
         if self.target_value is not None:
             arrays.update({f"target/{k}": v for k, v in self.target_value.items()})
+        if self.config.value_target_steps is not None:
+            arrays.update(self.pending.arrays())
         arrays.update({f"env/{k}": v for k, v in self.model.state_arrays(state).items()})
         header = {
             "kind": "training",
@@ -695,6 +745,8 @@ class Trainer:
                     name: np.array(arrays[f"target/{name}"], dtype=np.float64)
                     for name in self.target_value
                 }
+            if self.config.value_target_steps is not None:
+                self.pending = _Pending.from_arrays(arrays, self.obs_dim, self.action_dim)
             planner = {k[8:]: v for k, v in arrays.items() if k.startswith("planner/")}
             self.planner.load_state_arrays(planner)
             state = self.model.state_from_arrays(
@@ -770,3 +822,62 @@ def _value_params(params: dict[str, Any]) -> dict[str, np.ndarray]:
         for name, value in params.items()
         if name.startswith("value/")
     }
+
+
+def n_step_returns(
+    rewards: np.ndarray, count: int, window: int, tail: np.ndarray, gamma: float, scale: float
+) -> np.ndarray:
+    """R_i = sum_{k<m} gamma^k scale r_{i+k} + gamma^m tail[i], m = min(window, n - i), for
+    the first `count` of n rewards: `tail[i]` is the value of the state m steps after i (0
+    where none is to be added)."""
+    n = len(rewards)
+    out = np.empty(count)
+    for i in range(count):
+        m = min(window, n - i)
+        powers = gamma ** np.arange(m + 1)
+        out[i] = scale * float(powers[:m] @ rewards[i : i + m]) + powers[m] * tail[i]
+    return out
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """The executed steps of the current episode that wait for their n-step targets."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+
+    @classmethod
+    def empty(cls, obs_dim: int, action_dim: int) -> _Pending:
+        return cls(np.empty((0, obs_dim)), np.empty((0, action_dim)), np.empty(0))
+
+    def extend(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> _Pending:
+        return _Pending(
+            np.concatenate([self.obs, obs]),
+            np.concatenate([self.actions, actions]),
+            np.concatenate([self.rewards, rewards]),
+        )
+
+    def drop(self, count: int) -> _Pending:
+        return _Pending(self.obs[count:], self.actions[count:], self.rewards[count:])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "pending/obs": self.obs,
+            "pending/actions": self.actions,
+            "pending/rewards": self.rewards,
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], obs_dim: int, action_dim: int) -> _Pending:
+        obs, actions = arrays["pending/obs"], arrays["pending/actions"]
+        rewards = arrays["pending/rewards"]
+        if (
+            obs.shape[1:] != (obs_dim,)
+            or actions.shape[1:] != (action_dim,)
+            or not (len(obs) == len(actions) == len(rewards))
+        ):
+            raise checkpoint.CheckpointError("the pending n-step samples do not fit this env")
+        return cls(
+            np.array(obs, np.float64), np.array(actions, np.float64), np.array(rewards, np.float64)
+        )
