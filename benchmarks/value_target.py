@@ -25,6 +25,7 @@ import numpy as np
 from docsection import write_section
 
 FIGURE = Path(__file__).resolve().parents[1] / "docs" / "value_target.png"
+DASHES = ("-", "--", ":", "-.")
 
 
 def train(env: str, seed: int, budget: int, tau: float | None, out: Path) -> None:
@@ -53,7 +54,7 @@ def windows(series: dict[str, np.ndarray], edges: np.ndarray) -> list[str]:
             cells.append("-")
             continue
         loss = series["value_loss"][inside]
-        loss = f"{np.nanmax(loss):.2f}" if np.isfinite(loss).any() else "-"
+        loss = f"{np.nanmax(loss):.3g}" if np.isfinite(loss).any() else "-"
         cells.append(f"{series['score'][inside].mean():.0f} / {loss}")
     return cells
 
@@ -151,12 +152,17 @@ def figure(series: dict[tuple[str, int], dict[str, np.ndarray]], env: str, out: 
 
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 7), sharex=True, layout="constrained")
     labels = list(dict.fromkeys(label for label, _ in series))
+    seeds = sorted({seed for _, seed in series})
     for (label, seed), data in series.items():
-        style = dict(color=f"C{labels.index(label)}", ls="-" if seed % 2 == 0 else "--")
+        # one colour per setting and one dash per seed; a single setting: one colour per seed
+        if len(labels) == 1:
+            style = dict(color=f"C{seeds.index(seed)}", ls="-")
+        else:
+            style = dict(color=f"C{labels.index(label)}", ls=DASHES[seeds.index(seed) % 4])
         x = data["sim_steps"] / 1e6
         top.plot(x, data["score"], lw=0.9, label=f"{label}, seed {seed}", **style)
         bottom.plot(x, data["value_loss"], lw=0.9, **style)
-    top.set_title(f"{env}: p-RHEA training with the paper's or a lagged value target")
+    top.set_title(f"{env}: p-RHEA training, value targets: {', '.join(labels)}")
     top.set_ylabel("training episode score")
     bottom.set_ylabel("value loss (mean squared error)")
     bottom.set_yscale("log")
