@@ -126,6 +126,7 @@ def summarise(
         "seed": config["seed"],
         "budget": budget,
         "value_target_tau": config.get("value_target_tau"),
+        "value_target_steps": config.get("value_target_steps"),
         "env_kwargs": config.get("env_kwargs", {}),
         "training_sim_steps": steps,
         "training_wall_s": round(wall_s),
@@ -143,6 +144,8 @@ def ship(args: argparse.Namespace, header: dict, arrays: dict, summary: dict) ->
     params = checkpoint.params_from(arrays, header["obs_dim"], header["action_dim"])
     tau = config.get("value_target_tau")
     options = f" --value-target-tau {tau}" if tau is not None else ""
+    steps = config.get("value_target_steps")
+    options += f" --value-target-steps {steps}" if steps is not None else ""
     env_kwargs = config.get("env_kwargs", {})
     if env_kwargs:
         options += " --env-kwargs " + " ".join(checkpoint.env_kwargs_options(env_kwargs))

@@ -13,7 +13,7 @@ script reads its value network two ways, then plays the run's next training epis
 - the share of the buffer's states with the first joint bent to the positive side;
 - then a copy of the run resumes from the checkpoint (`Trainer.resume`, the run's own
   settings, 1 thread) and plays one training episode exactly as the run did, recording at
-  each planning cycle V at the state it starts from, the joint's side, and the rewards.
+  each planning cycle V at the state it starts from and the joint's side.
 
 The table goes into the `--section` of docs/benchmarks.md.
 """
@@ -59,7 +59,7 @@ def next_episode(header: dict, path: Path) -> dict[str, float]:
         (run / "config.json").write_text(json.dumps({"config": header["config"]}))
         shutil.copy(path, run / checkpoint.FILENAME)
         trainer = Trainer.resume(run, threads=1)
-        values, sides, rewards = [], [], []
+        values, sides = [], []
         plan = trainer.planner.plan
         joint = trainer.env.unwrapped.data.qpos  # qpos[3] is joint 1
 
@@ -68,7 +68,6 @@ def next_episode(header: dict, path: Path) -> dict[str, float]:
             obs = trainer.model.observation(state)
             values.append(float(trainer.prior.nets.value(obs[None])[0]))
             sides.append(float(np.sign(joint[3])))
-            rewards.append(float(result.rewards[: max(1, result.length // 2)].sum()))
             return result
 
         trainer.planner.plan = recording_plan
@@ -109,6 +108,8 @@ def main() -> None:
         header, arrays = checkpoint.load(path)
         if header.get("kind") != "training" or header.get("env_id") != "Swimmer-v5":
             raise SystemExit(f"error: {path} is not a Swimmer-v5 training checkpoint")
+        if header["counters"]["episode_length"] != 0:
+            raise SystemExit(f"error: {path} was written mid-episode, not at an episode's end")
         v, v_mirrored, positive = mirror_test(arrays)
         e = next_episode(header, path)
         lines.append(

@@ -57,8 +57,10 @@ def test_resume_equals_uninterrupted(tmp_path, settings):
     straight = Trainer.create(config, tmp_path / "straight", threads=2)
     straight.run()
     interrupted = Trainer.create(config, tmp_path / "stopped", threads=2)
-    interrupted.run(stop_after_cycles=9)  # stops mid-episode, past replay start
+    interrupted.run(stop_after_cycles=9)  # stops mid-episode
     assert interrupted.counters.sim_steps < config.total_budget
+    if config.value_target_steps is not None:  # steps waiting for their targets
+        assert len(interrupted.pending.rewards) > 0
     resumed = Trainer.resume(tmp_path / "stopped", threads=1)
     resumed.run()
     assert resumed.counters.sim_steps == straight.counters.sim_steps
@@ -233,6 +235,23 @@ def test_n_step_targets_bootstrap_from_the_value_of_the_state_reached(tmp_path):
             trainer.buffer.returns[3:5], [0.1 * (r3 + g * r4), 0.1 * r4], rtol=1e-6
         )
         assert len(trainer.pending.rewards) == 0
+        # an episode of 5 steps at once: a terminal cuts only the windows that reach it, a
+        # time limit bootstraps them from the last state
+        for end, last in (
+            ("terminated", 0.0),
+            ("truncated", trainer.prior.nets.value(next_obs[None])[0]),
+        ):
+            trainer.buffer = type(trainer.buffer)(50, trainer.obs_dim, 1)
+            trainer.pending = trainer.pending.extend(obs, actions, rewards)
+            trainer._store_n_step(next_obs, end)
+            tail = np.concatenate([values[:2], [last, last, last]])
+            window = [(0, 3), (1, 3), (2, 3), (3, 2), (4, 1)]
+            want = [
+                0.1 * sum(g**k * rewards[i + k] for k in range(m)) + g**m * tail[i]
+                for i, m in window
+            ]
+            np.testing.assert_allclose(trainer.buffer.returns[:5], want, rtol=1e-6, err_msg=end)
+            np.testing.assert_allclose(trainer.buffer.obs[:5], obs, rtol=1e-6)
     finally:
         trainer.close()
 

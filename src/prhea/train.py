@@ -29,7 +29,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from gymnasium.wrappers import TimeLimit
@@ -546,13 +546,14 @@ class Trainer:
         c.sim_steps += plan.sim_steps
         c.cycles += 1
         steps = max(1, plan.length // 2)
-        observations = []
+        observations, rewards = [], []
         executed = 0
         episode_over = terminated = False
         for t in range(steps):
             observations.append(self.model.observation(self.model.capture(data)))
             _, reward, terminated, _, _ = self.env.step(plan.actions[t])
             check_reward(reward, plan.rewards[t], f"cycle {c.cycles}, step {t}")
+            rewards.append(float(reward))
             executed += 1
             c.executed_steps += 1
             c.episode_length += 1
@@ -565,7 +566,7 @@ class Trainer:
             self.buffer.add(np.array(observations), plan.actions[:executed], returns[:executed])
         else:
             self.pending = self.pending.extend(
-                np.array(observations), plan.actions[:executed], plan.rewards[:executed]
+                np.array(observations), plan.actions[:executed], np.array(rewards)
             )
             end = ("terminated" if terminated else "truncated") if episode_over else None
             self._store_n_step(self.model.observation(self.model.capture(data)), end)
@@ -590,10 +591,14 @@ class Trainer:
         layers = tuple((t[f"value/w{i}"], t[f"value/b{i}"]) for i in (1, 2, 3))
         return mlp_forward(layers, obs, LEAK)[:, 0]
 
-    def _store_n_step(self, next_obs: np.ndarray, end: str | None) -> None:
+    def _store_n_step(
+        self, next_obs: np.ndarray, end: Literal["terminated", "truncated"] | None
+    ) -> None:
         """`value_target_steps`: move the pending steps whose N-step window is complete
-        (all of them at an episode's `end`, "terminated" or "truncated") into the buffer with
-        their targets; `next_obs` is the state reached after the last executed step."""
+        (all of them at an episode's `end`) into the buffer with their targets; `next_obs` is
+        the state reached after the last executed step. (So the buffer reaches
+        `replay_start`, and learning starts, up to N - 1 executed steps later than with the
+        paper's targets.)"""
         cfg, pending = self.config, self.pending
         n, window = len(pending.rewards), cfg.value_target_steps
         count = n if end is not None else max(0, n - window + 1)
@@ -829,7 +834,8 @@ def n_step_returns(
 ) -> np.ndarray:
     """R_i = sum_{k<m} gamma^k scale r_{i+k} + gamma^m tail[i], m = min(window, n - i), for
     the first `count` of n rewards: `tail[i]` is the value of the state m steps after i (0
-    where none is to be added)."""
+    where none is to be added). (`Planner.returns` discounts a whole plan to its end; these
+    windows end N steps on.)"""
     n = len(rewards)
     out = np.empty(count)
     for i in range(count):
@@ -875,6 +881,7 @@ class _Pending:
         if (
             obs.shape[1:] != (obs_dim,)
             or actions.shape[1:] != (action_dim,)
+            or rewards.ndim != 1
             or not (len(obs) == len(actions) == len(rewards))
         ):
             raise checkpoint.CheckpointError("the pending n-step samples do not fit this env")
