@@ -837,10 +837,10 @@ def n_step_returns(
     where none is to be added). (`Planner.returns` discounts a whole plan to its end; these
     windows end N steps on.)"""
     n = len(rewards)
+    powers = gamma ** np.arange(window + 1)
     out = np.empty(count)
     for i in range(count):
         m = min(window, n - i)
-        powers = gamma ** np.arange(m + 1)
         out[i] = scale * float(powers[:m] @ rewards[i : i + m]) + powers[m] * tail[i]
     return out
 
