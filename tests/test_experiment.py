@@ -795,6 +795,93 @@ def test_a_stopped_ray_cluster_grid_gets_its_running_jobs_files_back(tmp_path):
     assert f"Hopper-v5/{marker}p/seed0  started, training " in status.stdout, status.stdout
 
 
+def test_a_cluster_tasks_file_sync_sends_each_changed_file_once(tmp_path):
+    # A cluster's task sends its job's files to the driver while it runs: each new or
+    # changed file once, never an atomic write's temporary file, the lock, or results.json
+    # (which marks the job finished and comes with the task's return).
+    from prhea.experiment import FileSink, FileSync
+
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train/checkpoint.npz").write_bytes(b"c1")
+    (tmp_path / "train/progress.csv").write_bytes(b"p1")
+    (tmp_path / "train/.checkpoint.npz.x1y2.tmp").write_bytes(b"half")
+    (tmp_path / ".lock").write_bytes(b"")
+    (tmp_path / "results.json").write_bytes(b"{}")
+    sink = FileSink()
+    sync = FileSync(tmp_path, lambda files: sink.put("T/a/seed0", files), every_s=0.05)
+    assert sync.send_changed() == 2
+    assert sync.send_changed() == 0
+    (tmp_path / "train/progress.csv").write_bytes(b"p2")
+    (tmp_path / "episodes").mkdir()
+    (tmp_path / "episodes/episode0.json").write_bytes(b"e0")
+    assert sync.send_changed() == 2
+    assert sink.take("other") == {}
+    assert sink.take("T/a/seed0") == {
+        "T/a/seed0": {
+            "train/checkpoint.npz": b"c1",
+            "train/progress.csv": b"p2",
+            "episodes/episode0.json": b"e0",
+        }
+    }
+    assert sink.take() == {}
+    # as a context, it sends from its own thread, and a send under way ends before it leaves
+    with FileSync(tmp_path, lambda files: sink.put("T/b/seed0", files), every_s=0.05):
+        deadline = time.perf_counter() + 30
+        while not sink.files and time.perf_counter() < deadline:
+            time.sleep(0.01)
+    assert set(sink.take()["T/b/seed0"]) == {
+        "train/checkpoint.npz",
+        "train/progress.csv",
+        "episodes/episode0.json",
+    }
+
+
+def test_a_ray_cluster_grid_whose_driver_is_killed_keeps_what_its_tasks_saved(tmp_path):
+    # On a cluster the tasks send their jobs' changed files back while they run, so a
+    # driver killed outright (kill -9, a lost node) keeps the finished episodes and the
+    # last checkpoint that reached it; the rerun goes on from them. A Ray of this
+    # machine's own stands in for the cluster, its tasks made to run as a cluster's do.
+    pytest.importorskip("ray")
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        "name = 'g'\ntasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 50\nmax_steps = 20\n"
+        "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 5\ngenerations = 2\n"
+        "[[algos]]\nname = 'p'\nalgo = 'prhea'\nbudget = 1_000_000\nhorizon = 5\n"
+        "[algos.train]\ncheckpoint_every_cycles = 2\n"
+    )
+    out = tmp_path / "out"
+    driver = (
+        "import sys, prhea.experiment as e; e._shares_disk = lambda address: False; "
+        "e.SYNC_EVERY_S = e.PROGRESS_EVERY_S = 0.5; "
+        "from prhea.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
+    args = ["experiment", str(grid), "--out", str(out), "--no-progress", "--ray"]
+    process = subprocess.Popen(
+        [sys.executable, "-c", driver, *args], stderr=subprocess.PIPE, text=True
+    )
+    played = out / "Hopper-v5/r/seed0/episodes/episode0.json"
+    trained = out / "Hopper-v5/p/seed0/train/checkpoint.npz"
+    deadline = time.perf_counter() + 300
+    while process.poll() is None and time.perf_counter() < deadline:
+        if played.exists() and trained.exists():
+            break
+        time.sleep(0.2)
+    process.kill()
+    _, stderr = process.communicate(timeout=60)
+    assert played.exists() and trained.exists(), stderr
+    assert not (out / "Hopper-v5/r/seed0/results.json").exists()  # the jobs were running
+    from prhea.play import replay_return
+
+    # the episode came whole: its trajectory replays to the return its summary reports
+    replayed, _ = replay_return(played.with_suffix(".npz"))
+    assert replayed == pytest.approx(json.loads(played.read_text())["return"], abs=1e-9)
+    with np.load(trained, allow_pickle=False) as f:
+        assert "header" in f.files
+    status = run_cli("experiment", str(grid), "--out", str(out), "--status")
+    assert "Hopper-v5/r/seed0  started, episodes " in status.stdout, status.stdout
+    assert "Hopper-v5/p/seed0  started, training " in status.stdout, status.stdout
+
+
 HIDDEN_EXTRAS_DRIVER = (
     "import sys, importlib.util as u; real = u.find_spec; "
     "u.find_spec = lambda name, *a: None if name in sys.argv[1].split(',') else real(name, *a); "

@@ -580,8 +580,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ADDRESS",
         help="run the jobs as Ray tasks: on the cluster at ADDRESS (HOST:PORT of a `ray start "
         "--head`, ray://HOST:PORT, or auto), or on a Ray of its own started here when no "
-        "address is given (pip install 'prhea[ray]'); on a cluster a task's files come back "
-        "when it ends, and a stop asks the running tasks to stop and save first",
+        "address is given (pip install 'prhea[ray]'); on a cluster a running task sends its job's "
+        "changed files back every minute and all of them when it ends, and a stop asks the "
+        "running tasks to stop and save first",
     )
     experiment.add_argument(
         "--only",

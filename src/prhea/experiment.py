@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import fnmatch
+import hashlib
 import json
 import math
 import multiprocessing
@@ -384,8 +385,84 @@ def _read_tree(folder: Path) -> dict[str, bytes]:
     return {
         str(p.relative_to(folder)): p.read_bytes()
         for p in folder.rglob("*")
-        if p.is_file() and p.name != LOCK_FILE
+        if p.is_file() and p.name != LOCK_FILE and not _is_temporary(p)
     }
+
+
+SYNC_EVERY_S = 60.0  # how often a cluster's task sends its job's changed files back
+
+
+class FileSink:
+    """The driver's mailbox (a Ray actor) for the files that a cluster's tasks send while
+    they run, by job key, until the driver takes them (`_run_on_ray`)."""
+
+    def __init__(self) -> None:
+        self.files: dict[str, dict[str, bytes]] = {}
+
+    def put(self, key: str, files: dict[str, bytes]) -> None:
+        self.files.setdefault(key, {}).update(files)
+
+    def take(self, key: str | None = None) -> dict[str, dict[str, bytes]]:
+        """Every job's files sent since the last take, or only `key`'s."""
+        if key is None:
+            taken, self.files = self.files, {}
+            return taken
+        return {key: self.files.pop(key)} if key in self.files else {}
+
+
+class FileSync:
+    """While active, sends a running job's changed files to `send` every `every_s`
+    seconds, from a thread of its own, so that a driver killed outright (`kill -9`, a lost
+    node) keeps what the job saved up to the last send. Files are read in name order, so a
+    training's checkpoint is read before the progress rows that follow it, and each one
+    whole: prhea replaces them atomically (the temporary files are skipped). `results.json`
+    is left to the task's return, which marks the job finished. Leaving waits for a send
+    under way, so every send is done before the task returns."""
+
+    def __init__(self, folder: Path, send: Callable[[dict[str, bytes]], None], every_s: float):
+        self.folder, self.send, self.every_s = folder, send, every_s
+        self._sent: dict[str, bytes] = {}  # name -> SHA-256 of what was sent
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="prhea-file-sync", daemon=True)
+
+    def __enter__(self) -> FileSync:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.every_s):
+            with contextlib.suppress(Exception):  # a driver gone, say: the next send retries
+                self.send_changed()
+
+    def send_changed(self) -> int:
+        """Send the files changed since the last send; returns how many."""
+        changed, digests = {}, {}
+        for path in sorted(self.folder.rglob("*")):
+            name = str(path.relative_to(self.folder))
+            if path.name in (LOCK_FILE, "results.json") or _is_temporary(path):
+                continue
+            try:
+                if not path.is_file():
+                    continue
+                data = path.read_bytes()
+            except OSError:  # replaced or removed since the listing
+                continue
+            digest = hashlib.sha256(data).digest()
+            if self._sent.get(name) != digest:
+                changed[name], digests[name] = data, digest
+        if changed:
+            self.send(changed)
+            self._sent.update(digests)
+        return len(changed)
+
+
+def _is_temporary(path: Path) -> bool:
+    """An atomic write's temporary file (`prhea.files.atomic_write_bytes`)."""
+    return path.name.startswith(".") and path.name.endswith(".tmp")
 
 
 def _write_tree(folder: Path, files: dict[str, bytes]) -> None:
@@ -402,7 +479,12 @@ def _write_tree(folder: Path, files: dict[str, bytes]) -> None:
 
 
 def _run_job_portable(
-    job: Job, files: dict[str, bytes], threads: int, origin: dict[str, Any] | None = None
+    job: Job,
+    files: dict[str, bytes],
+    threads: int,
+    origin: dict[str, Any] | None = None,
+    sink: Any = None,
+    sync_every_s: float = SYNC_EVERY_S,
 ) -> tuple[dict[str, Any] | BaseException, dict[str, bytes]]:
     """`run_job` in a private folder of whichever machine runs it. The job's files travel
     both ways by value, so the experiment directory need not be on shared storage.
@@ -410,13 +492,23 @@ def _run_job_portable(
     with the job's files either way: what a stopped training checkpointed and the episodes
     a stopped evaluation finished come back as they would stay in a local job's folder.
     `origin` (`_origin`) is where the grid runs: a model file the job names (`xml_file`)
-    is looked up as the grid's command would, and must be the same file there."""
+    is looked up as the grid's command would, and must be the same file there. With a
+    `sink` (the driver's `FileSink` actor) the job's changed files also go to it every
+    `sync_every_s` seconds while it runs (`FileSync`)."""
     import tempfile
 
     with tempfile.TemporaryDirectory(prefix="prhea-job-") as folder:
         _write_tree(Path(folder), files)
+        sync: contextlib.AbstractContextManager[Any] = contextlib.nullcontext()
+        if sink is not None:
+            import ray
+
+            def send(changed: dict[str, bytes]) -> None:
+                ray.get(sink.put.remote(job.key, changed))
+
+            sync = FileSync(Path(folder), send, sync_every_s)
         try:
-            with _in_directory((origin or {}).get("cwd")):
+            with sync, _in_directory((origin or {}).get("cwd")):
                 _check_model_files(job, (origin or {}).get("env_files"))
                 outcome: dict[str, Any] | BaseException = run_job(job, Path(folder), threads)
         except BaseException as exc:  # noqa: BLE001 - returned, with the files, to the driver
@@ -821,15 +913,23 @@ def _run_on_ray(
     """Yield (job, result), or (job, the error it stopped with), as Ray tasks finish; each
     finished task's files are written under `out`.
     On a Ray of this machine's own ("local") the tasks run in the jobs' folders; on a
-    cluster a task's files come back only when it ends, so the work left counts whole jobs.
-    A stop asks the running tasks to stop first (Ray's cancel interrupts them as Ctrl-C
-    does a local job), waits up to RAY_STOP_WAIT_S for them, and keeps what they saved."""
+    cluster a task sends its job's changed files every SYNC_EVERY_S seconds while it runs
+    (to a `FileSink` actor, which the driver empties into the jobs' folders as it waits),
+    and all of them when it ends. A stop asks the running tasks to stop first (Ray's cancel
+    interrupts them as Ctrl-C does a local job), waits up to RAY_STOP_WAIT_S for them, and
+    keeps what they saved; a driver killed outright keeps what the last sends brought."""
     try:
         import ray
     except ImportError as exc:  # installed (`_check_installed`) but broken
         raise ExperimentError(f"--ray: Ray is installed but does not import ({exc})") from None
     _init_ray(ray, address)
     here = _shares_disk(address)
+
+    def synced(key: str | None = None) -> None:
+        """Write what the running tasks sent (`key`'s only, if given) into their folders."""
+        if sink is not None:
+            for job_key, files in ray.get(sink.take.remote(key)).items():
+                _write_tree(out / job_key, files)
 
     def returned(ref: Any) -> tuple[Job, dict[str, Any] | BaseException]:
         """A finished task's outcome, its files written to its job's folder here."""
@@ -840,13 +940,20 @@ def _run_on_ray(
             cause = getattr(exc, "cause", None)
             outcome = cause if isinstance(cause, BaseException) else exc
             files = {}
+        # what it sent while it ran first: its sends were done before it returned, and its
+        # last files are newer
+        with contextlib.suppress(Exception):
+            synced(job.key)
         _write_tree(out / job.key, files)
         if isinstance(outcome, BaseException):
             outcome = _named_here(outcome, out / job.key)
         return job, outcome
 
+    sink = None
     try:
         task = ray.remote(num_cpus=threads)(_run_job_here if here else _run_job_portable)
+        if not here:
+            sink = ray.remote(num_cpus=0)(FileSink).remote()
         refs = {}
         for job in jobs:
             folder = out / job.key
@@ -854,7 +961,7 @@ def _run_on_ray(
                 refs[task.remote(job, str(folder.resolve()), threads)] = job
                 continue
             files = _read_tree(folder) if folder.exists() else {}
-            refs[task.remote(job, files, threads, _origin(job))] = job
+            refs[task.remote(job, files, threads, _origin(job), sink, SYNC_EVERY_S)] = job
         remaining = list(refs)
         try:
             slots = max(1, int(ray.cluster_resources().get("CPU", threads)) // threads)
@@ -864,6 +971,8 @@ def _run_on_ray(
             while remaining:
                 report(min(len(remaining), slots), slots)
                 done, remaining = ray.wait(remaining, num_returns=1, timeout=PROGRESS_EVERY_S)
+                with contextlib.suppress(Exception):  # best effort: the return brings all
+                    synced()
                 if not done:
                     continue
                 job, outcome = returned(done[0])
@@ -884,6 +993,8 @@ def _run_on_ray(
                     for ref in stopped:
                         with contextlib.suppress(Exception):
                             returned(ref)
+                with contextlib.suppress(Exception):  # the tasks that did not stop in time
+                    synced()
             for ref in remaining:
                 with contextlib.suppress(Exception):
                     ray.cancel(ref, force=True)
