@@ -10,6 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -795,24 +796,31 @@ def test_a_stopped_ray_cluster_grid_gets_its_running_jobs_files_back(tmp_path):
     assert f"Hopper-v5/{marker}p/seed0  started, training " in status.stdout, status.stdout
 
 
-def test_a_cluster_tasks_file_sync_sends_each_changed_file_once(tmp_path):
-    # A cluster's task sends its job's files to the driver while it runs: each new or
-    # changed file once, never an atomic write's temporary file, the lock, or results.json
-    # (which marks the job finished and comes with the task's return).
+def test_a_cluster_tasks_file_sync_sends_each_change_once(tmp_path):
+    # A cluster's task sends its job's files to the driver while it runs: each new, changed
+    # or removed file once, never what the driver gave it, an atomic write's temporary
+    # file, the lock, or results.json (which marks the job finished and comes with the
+    # task's return).
     from prhea.experiment import FileSink, FileSync
 
     (tmp_path / "train").mkdir()
+    (tmp_path / "job.json").write_bytes(b"j")
     (tmp_path / "train/checkpoint.npz").write_bytes(b"c1")
     (tmp_path / "train/progress.csv").write_bytes(b"p1")
     (tmp_path / "train/.checkpoint.npz.x1y2.tmp").write_bytes(b"half")
     (tmp_path / ".lock").write_bytes(b"")
     (tmp_path / "results.json").write_bytes(b"{}")
     sink = FileSink()
-    sync = FileSync(tmp_path, lambda files: sink.put("T/a/seed0", files), every_s=0.05)
+    sync = FileSync(
+        tmp_path, lambda files: sink.put("T/a/seed0", files), every_s=60, known={"job.json": b"j"}
+    )
     assert sync.send_changed() == 2
     assert sync.send_changed() == 0
     (tmp_path / "train/progress.csv").write_bytes(b"p2")
     (tmp_path / "episodes").mkdir()
+    (tmp_path / "episodes/episode0.partial.npz").write_bytes(b"e0p")
+    assert sync.send_changed() == 2
+    (tmp_path / "episodes/episode0.partial.npz").unlink()
     (tmp_path / "episodes/episode0.json").write_bytes(b"e0")
     assert sync.send_changed() == 2
     assert sink.take("other") == {}
@@ -820,31 +828,86 @@ def test_a_cluster_tasks_file_sync_sends_each_changed_file_once(tmp_path):
         "T/a/seed0": {
             "train/checkpoint.npz": b"c1",
             "train/progress.csv": b"p2",
+            "episodes/episode0.partial.npz": None,  # removed: the episode is over
             "episodes/episode0.json": b"e0",
         }
     }
     assert sink.take() == {}
-    # as a context, it sends from its own thread, and a send under way ends before it leaves
-    with FileSync(tmp_path, lambda files: sink.put("T/b/seed0", files), every_s=0.05):
-        deadline = time.perf_counter() + 30
-        while not sink.files and time.perf_counter() < deadline:
-            time.sleep(0.01)
-    assert set(sink.take()["T/b/seed0"]) == {
-        "train/checkpoint.npz",
-        "train/progress.csv",
+    # what the task returns removes, beside its files, those the driver was sent before
+    (tmp_path / "train/progress.csv").unlink()
+    assert sync.removed({"job.json": b"j", "train/checkpoint.npz": b"c1"}) == [
         "episodes/episode0.json",
+        "train/progress.csv",
+    ]
+    # a job whose task returned takes no late send
+    sink.take("T/a/seed0", close=True)
+    sink.put("T/a/seed0", {"train/progress.csv": b"old"})
+    assert sink.take() == {}
+
+
+def test_leaving_a_file_sync_waits_for_its_send_even_when_interrupted(tmp_path):
+    # Ray's cancel interrupts the task's main thread; a send under way must still finish
+    # before the task returns, or it would land after the task's newer files
+    from prhea.experiment import FileSync
+
+    (tmp_path / "progress.csv").write_bytes(b"p")
+    started, release, sent = threading.Event(), threading.Event(), []
+
+    def send(files):
+        started.set()
+        release.wait(30)
+        sent.append(files)
+
+    sync = FileSync(tmp_path, send, every_s=0.01)
+    main = threading.main_thread().ident
+    with pytest.raises(KeyboardInterrupt), sync:
+        assert started.wait(30)
+        threading.Timer(0.1, signal.pthread_kill, (main, signal.SIGINT)).start()
+        threading.Timer(0.6, release.set).start()
+    assert sent == [{"progress.csv": b"p"}]
+
+
+def test_a_ray_tasks_files_land_in_the_order_the_job_wrote_them(tmp_path, monkeypatch):
+    # so that a driver killed while it writes them leaves what a job killed there would:
+    # progress rows no older than the checkpoint, no episode summary without its
+    # trajectory, the training's files before the episodes, removals, results.json last
+    import prhea.experiment as experiment
+
+    written = []
+    monkeypatch.setattr(experiment, "atomic_write_bytes", lambda path, data: written.append(path))
+    (tmp_path / "episodes").mkdir()
+    (tmp_path / "episodes/episode1.partial.npz").write_bytes(b"p")
+    files = {
+        "results.json": b"{}",
+        "episodes/episode1.partial.npz": None,
+        "episodes/episode1.json": b"s",
+        "episodes/episode1.npz": b"t",
+        "train/checkpoint.npz": b"c",
+        "train/progress.csv": b"r",
+        "job.json": b"j",
     }
+    experiment._write_tree(tmp_path, files)
+    assert [str(p.relative_to(tmp_path)) for p in written] == [
+        "train/progress.csv",
+        "train/checkpoint.npz",
+        "job.json",
+        "episodes/episode1.npz",
+        "episodes/episode1.json",
+        "results.json",
+    ]
+    assert not (tmp_path / "episodes/episode1.partial.npz").exists()
 
 
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="the two jobs must run at once")
 def test_a_ray_cluster_grid_whose_driver_is_killed_keeps_what_its_tasks_saved(tmp_path):
     # On a cluster the tasks send their jobs' changed files back while they run, so a
     # driver killed outright (kill -9, a lost node) keeps the finished episodes and the
-    # last checkpoint that reached it; the rerun goes on from them. A Ray of this
+    # last checkpoint that reached it, and the training resumes from it. A Ray of this
     # machine's own stands in for the cluster, its tasks made to run as a cluster's do.
     pytest.importorskip("ray")
     grid = tmp_path / "grid.toml"
     grid.write_text(
-        "name = 'g'\ntasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 50\nmax_steps = 20\n"
+        "name = 'g'\ntasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 1000\nmax_steps = 20\n"
         "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 5\ngenerations = 2\n"
         "[[algos]]\nname = 'p'\nalgo = 'prhea'\nbudget = 1_000_000\nhorizon = 5\n"
         "[algos.train]\ncheckpoint_every_cycles = 2\n"
@@ -860,26 +923,32 @@ def test_a_ray_cluster_grid_whose_driver_is_killed_keeps_what_its_tasks_saved(tm
         [sys.executable, "-c", driver, *args], stderr=subprocess.PIPE, text=True
     )
     played = out / "Hopper-v5/r/seed0/episodes/episode0.json"
-    trained = out / "Hopper-v5/p/seed0/train/checkpoint.npz"
+    trained = out / "Hopper-v5/p/seed0/train"
     deadline = time.perf_counter() + 300
     while process.poll() is None and time.perf_counter() < deadline:
-        if played.exists() and trained.exists():
+        if played.exists() and (trained / "checkpoint.npz").exists():
             break
         time.sleep(0.2)
     process.kill()
     _, stderr = process.communicate(timeout=60)
-    assert played.exists() and trained.exists(), stderr
-    assert not (out / "Hopper-v5/r/seed0/results.json").exists()  # the jobs were running
+    assert played.exists() and (trained / "checkpoint.npz").exists(), stderr
+    for job in ("r", "p"):  # both were running
+        assert not (out / f"Hopper-v5/{job}/seed0/results.json").exists()
     from prhea.play import replay_return
 
     # the episode came whole: its trajectory replays to the return its summary reports
     replayed, _ = replay_return(played.with_suffix(".npz"))
     assert replayed == pytest.approx(json.loads(played.read_text())["return"], abs=1e-9)
-    with np.load(trained, allow_pickle=False) as f:
-        assert "header" in f.files
     status = run_cli("experiment", str(grid), "--out", str(out), "--status")
     assert "Hopper-v5/r/seed0  started, episodes " in status.stdout, status.stdout
     assert "Hopper-v5/p/seed0  started, training " in status.stdout, status.stdout
+    # the training goes on from the checkpoint that came back
+    with np.load(trained / "checkpoint.npz", allow_pickle=False) as f:
+        steps = json.loads(f["header"].tobytes().decode())["counters"]["sim_steps"]
+    resumed = run_cli(
+        "train", "--resume", str(trained), "--budget", str(steps + 1000), "--no-progress"
+    )
+    assert resumed.returncode == 0, resumed.stderr
 
 
 HIDDEN_EXTRAS_DRIVER = (

@@ -390,39 +390,60 @@ def _read_tree(folder: Path) -> dict[str, bytes]:
 
 
 SYNC_EVERY_S = 60.0  # how often a cluster's task sends its job's changed files back
+SYNC_TIMEOUT_S = 120.0  # how long a send, or the driver's take, waits for the sink
+
+Files = dict[str, bytes | None]  # a job's files by relative name; None: removed
 
 
 class FileSink:
     """The driver's mailbox (a Ray actor) for the files that a cluster's tasks send while
-    they run, by job key, until the driver takes them (`_run_on_ray`)."""
+    they run, by job key, until the driver takes them (`_run_on_ray`). A job taken with
+    `close` takes no more: a send that arrives after its task returned is dropped."""
 
     def __init__(self) -> None:
-        self.files: dict[str, dict[str, bytes]] = {}
+        self.files: dict[str, Files] = {}
+        self.closed: set[str] = set()
 
-    def put(self, key: str, files: dict[str, bytes]) -> None:
-        self.files.setdefault(key, {}).update(files)
+    def put(self, key: str, files: Files) -> None:
+        if key not in self.closed:
+            self.files.setdefault(key, {}).update(files)
 
-    def take(self, key: str | None = None) -> dict[str, dict[str, bytes]]:
+    def take(self, key: str | None = None, close: bool = False) -> dict[str, Files]:
         """Every job's files sent since the last take, or only `key`'s."""
         if key is None:
             taken, self.files = self.files, {}
             return taken
+        if close:
+            self.closed.add(key)
         return {key: self.files.pop(key)} if key in self.files else {}
 
 
 class FileSync:
-    """While active, sends a running job's changed files to `send` every `every_s`
-    seconds, from a thread of its own, so that a driver killed outright (`kill -9`, a lost
-    node) keeps what the job saved up to the last send. Files are read in name order, so a
-    training's checkpoint is read before the progress rows that follow it, and each one
-    whole: prhea replaces them atomically (the temporary files are skipped). `results.json`
-    is left to the task's return, which marks the job finished. Leaving waits for a send
-    under way, so every send is done before the task returns."""
+    """While active, sends a running job's changed and removed files (`Files`) to `send`
+    every `every_s` seconds, from a thread of its own, so that a driver killed outright
+    (`kill -9`, a lost node) keeps what the job saved up to the last send. `known` are the
+    files the job started with, name -> content, which need not be sent again.
 
-    def __init__(self, folder: Path, send: Callable[[dict[str, bytes]], None], every_s: float):
+    Files are read in name order, so that a training's checkpoint is read before the
+    progress rows appended after it, and an episode's summary before its trajectory (the
+    driver writes them the other way round, `_write_tree`). prhea replaces its files
+    atomically (their temporary files are skipped), except the rows appended to
+    progress.csv and the TensorBoard events, whose torn last row a resume drops.
+    `results.json` is left to the task's return, which marks the job finished. Leaving
+    waits for a send under way, even when interrupted, so every send is done before the
+    task returns; `removed()` then names the files to remove beside that return's."""
+
+    def __init__(
+        self,
+        folder: Path,
+        send: Callable[[Files], None],
+        every_s: float,
+        known: dict[str, bytes] | None = None,
+    ):
         self.folder, self.send, self.every_s = folder, send, every_s
-        self._sent: dict[str, bytes] = {}  # name -> SHA-256 of what was sent
-        self._stop = threading.Event()
+        # name -> SHA-256 of the content the driver has
+        self._known = {name: _digest(data) for name, data in (known or {}).items()}
+        self._stop, self._done = threading.Event(), threading.Event()
         self._thread = threading.Thread(target=self._loop, name="prhea-file-sync", daemon=True)
 
     def __enter__(self) -> FileSync:
@@ -431,33 +452,64 @@ class FileSync:
 
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
-        self._thread.join()
+        interrupted = None
+        # its own event, not join(): a join interrupted by a signal marks the thread
+        # stopped while it runs on (CPython 3.11's Thread._wait_for_tstate_lock)
+        while not self._done.is_set():
+            try:
+                self._done.wait()
+            except KeyboardInterrupt as error:  # Ray's cancel, mid-send: wait for it still
+                interrupted = error
+        if interrupted is not None:
+            raise interrupted
 
     def _loop(self) -> None:
-        while not self._stop.wait(self.every_s):
-            with contextlib.suppress(Exception):  # a driver gone, say: the next send retries
-                self.send_changed()
+        try:
+            while not self._stop.wait(self.every_s):
+                with contextlib.suppress(Exception):  # a driver gone: the next send retries
+                    self.send_changed()
+        finally:
+            self._done.set()
 
     def send_changed(self) -> int:
-        """Send the files changed since the last send; returns how many."""
-        changed, digests = {}, {}
-        for path in sorted(self.folder.rglob("*")):
-            name = str(path.relative_to(self.folder))
-            if path.name in (LOCK_FILE, "results.json") or _is_temporary(path):
-                continue
+        """Send the files changed or removed since the last send; returns how many."""
+        changed: Files = {}
+        digests: dict[str, bytes] = {}
+        for name, path in _job_files(self.folder):
             try:
-                if not path.is_file():
-                    continue
                 data = path.read_bytes()
             except OSError:  # replaced or removed since the listing
                 continue
-            digest = hashlib.sha256(data).digest()
-            if self._sent.get(name) != digest:
-                changed[name], digests[name] = data, digest
+            digest = _digest(data)
+            digests[name] = digest
+            if self._known.get(name) != digest:
+                changed[name] = data
+        changed.update(dict.fromkeys(set(self._known) - set(digests)))
         if changed:
             self.send(changed)
-            self._sent.update(digests)
+            self._known = digests
         return len(changed)
+
+    def removed(self, present: dict[str, bytes]) -> list[str]:
+        """The files the driver has (as far as this sync knows) that are not `present`."""
+        return sorted(set(self._known) - set(present))
+
+
+def _digest(data: bytes) -> bytes:
+    return hashlib.sha256(data).digest()
+
+
+def _job_files(folder: Path) -> list[tuple[str, Path]]:
+    """A job folder's files, by relative name in name order, less its lock file, its
+    `results.json` and atomic writes' temporary files."""
+    found = []
+    for path in sorted(folder.rglob("*")):
+        if path.name in (LOCK_FILE, "results.json") or _is_temporary(path):
+            continue
+        with contextlib.suppress(OSError):
+            if path.is_file():
+                found.append((str(path.relative_to(folder)), path))
+    return found
 
 
 def _is_temporary(path: Path) -> bool:
@@ -465,17 +517,25 @@ def _is_temporary(path: Path) -> bool:
     return path.name.startswith(".") and path.name.endswith(".tmp")
 
 
-def _write_tree(folder: Path, files: dict[str, bytes]) -> None:
-    """Write the files a (Ray) task returned; each must land inside `folder`."""
+def _write_tree(folder: Path, files: Files) -> None:
+    """Write the files a (Ray) task returned or sent, and remove those it names with None;
+    each must lie inside `folder`. The order is the one the job wrote them in, so that a
+    driver killed midway leaves what a job killed there would: in reverse name order
+    (train/ before episodes/, progress.csv before checkpoint.npz, an episode's trajectory
+    before its summary), then the removals, then results.json, which marks the job
+    finished."""
     root = folder.resolve()
     for name in files:
         target = (folder / name).resolve()
         if Path(name).is_absolute() or not target.is_relative_to(root):
             raise ExperimentError(f"a job returned the file {name!r}, outside its {folder}")
-    # results.json last: it marks the job finished, so it must not land before its files
-    for name in sorted(files, key=lambda name: name == "results.json"):
-        if Path(name).name != LOCK_FILE:
-            atomic_write_bytes(folder / name, files[name])
+    names = sorted((n for n in files if Path(n).name != LOCK_FILE), reverse=True)
+    for name in sorted(names, key=lambda n: (n == "results.json", files[n] is None)):
+        data = files[name]
+        if data is None:
+            (folder / name).unlink(missing_ok=True)
+        else:
+            atomic_write_bytes(folder / name, data)
 
 
 def _run_job_portable(
@@ -485,7 +545,7 @@ def _run_job_portable(
     origin: dict[str, Any] | None = None,
     sink: Any = None,
     sync_every_s: float = SYNC_EVERY_S,
-) -> tuple[dict[str, Any] | BaseException, dict[str, bytes]]:
+) -> tuple[dict[str, Any] | BaseException, Files]:
     """`run_job` in a private folder of whichever machine runs it. The job's files travel
     both ways by value, so the experiment directory need not be on shared storage.
     Returns the results, or the error the job stopped with (an interrupt: Ray's cancel),
@@ -499,21 +559,24 @@ def _run_job_portable(
 
     with tempfile.TemporaryDirectory(prefix="prhea-job-") as folder:
         _write_tree(Path(folder), files)
-        sync: contextlib.AbstractContextManager[Any] = contextlib.nullcontext()
+        sync = None
         if sink is not None:
             import ray
 
-            def send(changed: dict[str, bytes]) -> None:
-                ray.get(sink.put.remote(job.key, changed))
+            def send(changed: Files) -> None:
+                ray.get(sink.put.remote(job.key, changed), timeout=SYNC_TIMEOUT_S)
 
-            sync = FileSync(Path(folder), send, sync_every_s)
+            sync = FileSync(Path(folder), send, sync_every_s, known=files)
         try:
-            with sync, _in_directory((origin or {}).get("cwd")):
+            with sync or contextlib.nullcontext(), _in_directory((origin or {}).get("cwd")):
                 _check_model_files(job, (origin or {}).get("env_files"))
                 outcome: dict[str, Any] | BaseException = run_job(job, Path(folder), threads)
         except BaseException as exc:  # noqa: BLE001 - returned, with the files, to the driver
             outcome = _transportable(exc)
-        return outcome, _read_tree(Path(folder))
+        present = _read_tree(Path(folder))
+        # what the job removed (a finished episode's partial file) goes from the driver too
+        gone = sync.removed(present) if sync else sorted(set(files) - set(present))
+        return outcome, {**present, **dict.fromkeys(gone)}
 
 
 def _origin(job: Job) -> dict[str, Any]:
@@ -907,6 +970,17 @@ def _named_here(error: BaseException, folder: Path) -> BaseException:
 RAY_STOP_WAIT_S = 60.0  # how long a stopped grid waits for its Ray tasks to stop
 
 
+def _make_sink(ray: Any) -> Any:
+    """A `FileSink` actor on the driver's own node, which lives as long as the driver."""
+    options: dict[str, Any] = {"num_cpus": 0}
+    with contextlib.suppress(Exception):  # a Ray without node affinity places it anywhere
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        node = ray.get_runtime_context().get_node_id()
+        options["scheduling_strategy"] = NodeAffinitySchedulingStrategy(node, soft=False)
+    return ray.remote(**options)(FileSink).remote()
+
+
 def _run_on_ray(
     jobs: list[Job], out: Path, threads: int, address: str, report: Callable[[int, int], None]
 ):
@@ -926,9 +1000,13 @@ def _run_on_ray(
     here = _shares_disk(address)
 
     def synced(key: str | None = None) -> None:
-        """Write what the running tasks sent (`key`'s only, if given) into their folders."""
-        if sink is not None:
-            for job_key, files in ray.get(sink.take.remote(key)).items():
+        """Write what the running tasks sent into their folders; with `key`, only that
+        job's, whose task has returned (it sends no more)."""
+        if sink is None:
+            return
+        taken = ray.get(sink.take.remote(key, close=key is not None), timeout=SYNC_TIMEOUT_S)
+        for job_key, files in taken.items():
+            with contextlib.suppress(Exception):  # one job's unwritable file spares the others
                 _write_tree(out / job_key, files)
 
     def returned(ref: Any) -> tuple[Job, dict[str, Any] | BaseException]:
@@ -939,6 +1017,12 @@ def _run_on_ray(
         except ray.exceptions.RayTaskError as exc:  # a task that ran in place
             cause = getattr(exc, "cause", None)
             outcome = cause if isinstance(cause, BaseException) else exc
+            files = {}
+        except ray.exceptions.RayError as exc:  # its worker or node died: a failed job
+            outcome = ExperimentError(
+                f"its Ray task was lost ({type(exc).__name__}); a rerun goes on from the "
+                "files it had sent"
+            )
             files = {}
         # what it sent while it ran first: its sends were done before it returned, and its
         # last files are newer
@@ -951,9 +1035,13 @@ def _run_on_ray(
 
     sink = None
     try:
-        task = ray.remote(num_cpus=threads)(_run_job_here if here else _run_job_portable)
-        if not here:
-            sink = ray.remote(num_cpus=0)(FileSink).remote()
+        if here:
+            task = ray.remote(num_cpus=threads)(_run_job_here)
+        else:
+            # no retry: a retried task would start again from the files it was given, and
+            # its sends would overwrite the newer ones that its first try sent
+            task = ray.remote(num_cpus=threads, max_retries=0)(_run_job_portable)
+            sink = _make_sink(ray)
         refs = {}
         for job in jobs:
             folder = out / job.key
