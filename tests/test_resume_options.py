@@ -77,6 +77,56 @@ def test_a_config_json_edited_by_hand_is_refused_on_resume(run_dir, tmp_path, ke
     assert f"config.json does not match the run its checkpoint recorded ({shown})" in line
 
 
+def _without_recorded(run_dir, tmp_path, key):
+    """A copy of the run whose checkpoint records no `key`, as one of a prhea version from
+    before the setting existed."""
+    import shutil
+
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    with np.load(copy / "checkpoint.npz", allow_pickle=False) as f:
+        arrays = {name: f[name] for name in f.files}
+    header = json.loads(arrays["header"].tobytes().decode())
+    del header["config"][key]
+    arrays["header"] = np.frombuffer(json.dumps(header, sort_keys=True).encode(), np.uint8)
+    np.savez(copy / "checkpoint.npz", **arrays)
+    return copy
+
+
+def test_a_setting_one_side_lacks_counts_as_its_default(run_dir, tmp_path):
+    # a run recorded before --value-target-steps existed trained with the paper's targets:
+    # a config.json that adds the option by hand is refused, one at the default resumes
+    old = _without_recorded(run_dir, tmp_path, "value_target_steps")
+    payload = json.loads((old / "config.json").read_text())
+    payload["config"]["value_target_steps"] = 100
+    (old / "config.json").write_text(json.dumps(payload))
+    result = run_cli("train", "--resume", str(old), "--no-progress")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert "does not match the run its checkpoint recorded (value_target_steps null -> 100)" in (
+        line
+    )
+    payload["config"]["value_target_steps"] = None
+    (old / "config.json").write_text(json.dumps(payload))
+    steps = payload["config"]["budget"]
+    resumed = run_cli(
+        "train", "--resume", str(old), "--budget", str(steps + 500), "--threads", "1",
+        "--no-progress",
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr
+    # and a setting removed from config.json by hand stands for the default, not the run's
+    payload = json.loads((run_dir / "config.json").read_text())
+    del payload["config"]["replay_start"]
+    edited = tmp_path / "edited"
+    import shutil
+
+    shutil.copytree(run_dir, edited)
+    (edited / "config.json").write_text(json.dumps(payload))
+    result = run_cli("train", "--resume", str(edited), "--no-progress")
+    assert result.returncode == 2
+    assert "(replay_start 100 -> " in result.stderr
+
+
 def test_a_budget_below_the_steps_done_is_refused(run_dir):
     result = run_cli("train", "--resume", str(run_dir), "--budget", "10", "--no-progress")
     assert result.returncode == 2

@@ -228,14 +228,29 @@ UNRECORDED_SETTINGS = {"budget", "checkpoint_every_cycles", "checkpoint_every_mi
 def _check_config_matches(run_dir: Path, saved: dict, recorded: dict | None) -> None:
     """Refuse a config.json whose settings differ from those the checkpoint recorded (an
     edit by hand): the run would go on with settings it did not train with. The
-    `UNRECORDED_SETTINGS` may differ; a setting that one of them lacks (written by another
-    prhea version) is not compared."""
+    `UNRECORDED_SETTINGS` may differ. A setting that one of them lacks stands for its
+    default, as for a run of a prhea version before the setting existed (an option added
+    by hand is refused, as a changed one is)."""
     if not isinstance(recorded, dict):
         return  # a checkpoint older than the record
+    defaults = {}
+    for f in dataclasses.fields(TrainConfig):
+        if f.default is not dataclasses.MISSING:
+            defaults[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            defaults[f.name] = f.default_factory()
+    # the settings both hold, and those one of them lacks that have a default
+    keys = set(saved) & set(recorded) | (set(saved) ^ set(recorded)) & set(defaults)
     changed = [
-        f"{key} {json.dumps(recorded[key])} -> {json.dumps(saved[key])}"
-        for key in sorted(set(saved) & set(recorded) - UNRECORDED_SETTINGS)
-        if not _same_setting(key, saved[key], recorded[key], saved.get("env_id"))
+        f"{key} {json.dumps(recorded.get(key, defaults.get(key)))} -> "
+        f"{json.dumps(saved.get(key, defaults.get(key)))}"
+        for key in sorted(keys - UNRECORDED_SETTINGS)
+        if not _same_setting(
+            key,
+            saved.get(key, defaults.get(key)),
+            recorded.get(key, defaults.get(key)),
+            saved.get("env_id"),
+        )
     ]
     if changed:
         raise checkpoint.CheckpointError(
