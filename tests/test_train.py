@@ -50,7 +50,12 @@ OPTIMIZER_SETTINGS = [{"optimizer": name} for name in OPTIMIZERS] + [
 
 
 @pytest.mark.parametrize(
-    "settings", OPTIMIZER_SETTINGS, ids=["-".join(map(str, s.values())) for s in OPTIMIZER_SETTINGS]
+    "settings",
+    OPTIMIZER_SETTINGS,
+    ids=[
+        "-".join(f"{k}={v}" if k != "optimizer" else v for k, v in s.items())
+        for s in OPTIMIZER_SETTINGS
+    ],
 )
 def test_resume_equals_uninterrupted(tmp_path, settings):
     config = TrainConfig(**TINY, **settings)
