@@ -2,11 +2,15 @@
 
     .venv/bin/python benchmarks/value_clipped.py HalfCheetah-v5
         experiments/paper-lite/HalfCheetah-v5/prhea-h20/seed2/train [--percentile 0.5]
+        [--clip obs|value]
 
 Plays one episode (seed 100, NG = 5, one thread) as `prhea play ENV --algo prhea
---checkpoint RUN` does, except that each observation is clipped, per dimension, to the
-[p, 100 - p] percentiles of the run's replay buffer before the value reads it: V then
-never extrapolates past the states it was fitted on. Prints one JSON line.
+--checkpoint RUN` does, except that the value is kept within what its training saw. With
+`--clip obs` (the default) each observation is clipped, per dimension, to the [p, 100 - p]
+percentiles of the run's replay buffer before the value reads it: V then never
+extrapolates past the states it was fitted on. With `--clip value` V's output is clipped
+to the [p, 100 - p] percentiles of the buffer's value targets: V may read any state, but
+never rates one beyond the values it was fitted to. Prints one JSON line.
 """
 
 from __future__ import annotations
@@ -36,6 +40,17 @@ class ClippedValuePrior(LearnedPrior):
         return self.nets.value(np.clip(obs, self.low, self.high))
 
 
+class BoundedValuePrior(LearnedPrior):
+    """A prior whose value's output is clipped to [low, high]."""
+
+    def __init__(self, params, rng, low: float, high: float) -> None:
+        super().__init__(params, rng)
+        self.low, self.high = low, high
+
+    def value(self, obs: np.ndarray) -> np.ndarray | None:
+        return np.clip(self.nets.value(obs), self.low, self.high)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("env_id")
@@ -43,16 +58,20 @@ def main() -> None:
     parser.add_argument("--percentile", type=float, default=0.5, help="p of [p, 100 - p]")
     parser.add_argument("--seed", type=int, default=100, help="episode seed")
     parser.add_argument("--generations", type=int, default=5, help="NG")
+    parser.add_argument(
+        "--clip", choices=["obs", "value"], default="obs", help="what is kept in range"
+    )
     args = parser.parse_args()
     _, arrays = load(args.run)
-    states = arrays["buffer/obs"][: int(arrays["buffer/size"])]
-    low = np.percentile(states, args.percentile, axis=0)
-    high = np.percentile(states, 100 - args.percentile, axis=0)
+    size = int(arrays["buffer/size"])
+    kept = arrays["buffer/obs"][:size] if args.clip == "obs" else arrays["buffer/returns"][:size]
+    low = np.percentile(kept, args.percentile, axis=0)
+    high = np.percentile(kept, 100 - args.percentile, axis=0)
+    kind = ClippedValuePrior if args.clip == "obs" else BoundedValuePrior
 
     class Agent(PlannerAgent):
         def planner(self, rng: np.random.Generator) -> Planner:
-            prior = ClippedValuePrior(self.params, rng, low, high)
-            return Planner(self.model, self.config, rng, prior)
+            return Planner(self.model, self.config, rng, kind(self.params, rng, low, high))
 
     config = PlannerConfig(generations=args.generations)
     with Agent(args.env_id, config, args.run, threads=1) as agent:
@@ -63,6 +82,7 @@ def main() -> None:
             {
                 "env": args.env_id,
                 "run": str(args.run),
+                "clip": args.clip,
                 "percentile": args.percentile,
                 "seed": args.seed,
                 "generations": args.generations,
