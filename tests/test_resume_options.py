@@ -2,6 +2,7 @@
 
 import io
 import json
+import shutil
 import subprocess
 import sys
 
@@ -64,8 +65,6 @@ def test_options_equal_to_the_saved_run_the_budget_and_the_cadence_may_be_given(
 def test_a_config_json_edited_by_hand_is_refused_on_resume(run_dir, tmp_path, key, value, shown):
     # the checkpoint records the run's settings: an edited config.json would have the run go
     # on with settings it never trained with (env_kwargs "abc" was a traceback)
-    import shutil
-
     edited = tmp_path / "run"
     shutil.copytree(run_dir, edited)
     payload = json.loads((edited / "config.json").read_text())
@@ -80,8 +79,6 @@ def test_a_config_json_edited_by_hand_is_refused_on_resume(run_dir, tmp_path, ke
 def _without_recorded(run_dir, tmp_path, key):
     """A copy of the run whose checkpoint records no `key`, as one of a prhea version from
     before the setting existed."""
-    import shutil
-
     copy = tmp_path / "run"
     shutil.copytree(run_dir, copy)
     with np.load(copy / "checkpoint.npz", allow_pickle=False) as f:
@@ -118,8 +115,6 @@ def test_a_setting_one_side_lacks_counts_as_its_default(run_dir, tmp_path):
     payload = json.loads((run_dir / "config.json").read_text())
     del payload["config"]["replay_start"]
     edited = tmp_path / "edited"
-    import shutil
-
     shutil.copytree(run_dir, edited)
     (edited / "config.json").write_text(json.dumps(payload))
     result = run_cli("train", "--resume", str(edited), "--no-progress")
