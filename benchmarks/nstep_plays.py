@@ -25,8 +25,10 @@ from prhea.report import PAPER, _paper_score
 ROOT = Path(__file__).resolve().parents[1]
 GRID = ROOT / "experiments" / "paper-lite"
 RUNS = [
+    "Swimmer-v5=1=experiments/value-target/Swimmer-v5-nstep100-seed1/play-nstep100.json",
     "Swimmer-v5=2=experiments/value-target/Swimmer-v5-nstep100-seed2/play-nstep100.json",
     "HalfCheetah-v5=1=experiments/value-target/HalfCheetah-v5-nstep100-seed1/play-nstep100.json",
+    "HalfCheetah-v5=2=experiments/value-target/HalfCheetah-v5-nstep100-seed2/play-nstep100.json",
     "Hopper-v5=0=experiments/value-target/Hopper-v5-nstep100-seed0/play-nstep100.json",
 ]
 
@@ -64,7 +66,7 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(rows), figsize=(4.0 * len(rows), 3.4))
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.2 * len(rows), 3.4))
     labels = ["paper\ntargets", "n-step\nN = 100", "paper's\np-RHEA", "RHEA H=20\n(ours)"]
     colors = ["#8c8c8c", "#1f77b4", "#d62728", "#2ca02c"]
     lines = [
