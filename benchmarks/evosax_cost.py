@@ -9,7 +9,8 @@ evosax needs flax, which prhea does not install, so it runs in an interpreter of
 /tmp/evx && /tmp/evx/bin/pip install jax==X jaxlib==X evosax`); this script starts it with
 `--evosax-only` and reads its timings as JSON. Both sides time what a planner pays per
 generation: ask, then tell with a fitness computed in numpy (as the simulator's is), a fresh
-state every 20 generations (a planning cycle), on one CPU thread. evosax's ask and tell are
+state every 20 generations (a planning cycle), numpy on one BLAS thread and XLA with its
+multi-threaded Eigen off. evosax's ask and tell are
 jitted (compiled before timing) and their results are copied to numpy, which is what a
 planner that simulates the rows needs. Medians over `--cycles` cycles.
 """
@@ -24,12 +25,13 @@ import sys
 import time
 from pathlib import Path
 
-# one CPU thread for XLA and the BLAS, as the planner's optimiser runs, set before either loads
+# the BLAS on one thread, as the planner's optimiser runs, and XLA's multi-threaded Eigen off,
+# set before either loads
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 SIZES = [(16, 60, "Hopper"), (21, 340, "Humanoid")]  # NP, D (H = 20), the task it is
-EVOSAX = ["CMA_ES", "Sep_CMA_ES", "SimpleES"]  # evosax's counterparts of cmaes, icem's CEM
+EVOSAX = ["CMA_ES", "Sep_CMA_ES", "SimpleES"]  # evosax's nearest to cmaes and icem
 
 
 def evosax_costs(cycles: int) -> dict[str, dict[str, float]]:
@@ -109,8 +111,9 @@ def main() -> None:
         f"{args.evosax_python} --cycles {args.cycles}` (evosax {version[0] if version else '?'}"
         f", jax {version[1] if len(version) > 1 else '?'}).",
         "",
-        "Milliseconds per generation (ask + tell, a fresh state every 20 generations, one "
-        "CPU thread; evosax jitted, its rows copied to numpy and the fitness back):",
+        "Milliseconds per generation (ask + tell, a fresh state every 20 generations; numpy "
+        "on one BLAS thread, evosax jitted with XLA's multi-threaded Eigen off, its rows "
+        "copied to numpy and the fitness back):",
         "",
         f"| optimizer | {head} |",
         "|---|" + "---|" * len(SIZES),
