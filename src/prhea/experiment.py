@@ -382,11 +382,7 @@ def _run_job_in_worker(job: Job, out: str, experiment: str, threads: int) -> dic
 
 def _read_tree(folder: Path) -> dict[str, bytes]:
     """A job folder's files by relative name (its lock file stays where it is)."""
-    return {
-        str(p.relative_to(folder)): p.read_bytes()
-        for p in folder.rglob("*")
-        if p.is_file() and p.name != LOCK_FILE and not _is_temporary(p)
-    }
+    return {name: path.read_bytes() for name, path in _job_files(folder, results=True)}
 
 
 SYNC_EVERY_S = 60.0  # how often a cluster's task sends its job's changed files back
@@ -499,12 +495,14 @@ def _digest(data: bytes) -> bytes:
     return hashlib.sha256(data).digest()
 
 
-def _job_files(folder: Path) -> list[tuple[str, Path]]:
-    """A job folder's files, by relative name in name order, less its lock file, its
-    `results.json` and atomic writes' temporary files."""
+def _job_files(folder: Path, results: bool = False) -> list[tuple[str, Path]]:
+    """A job folder's files, by relative name in name order, less its lock file, atomic
+    writes' temporary files and (unless `results`) its `results.json`."""
     found = []
     for path in sorted(folder.rglob("*")):
-        if path.name in (LOCK_FILE, "results.json") or _is_temporary(path):
+        if path.name == LOCK_FILE or _is_temporary(path):
+            continue
+        if path.name == "results.json" and not results:
             continue
         with contextlib.suppress(OSError):
             if path.is_file():

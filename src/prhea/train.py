@@ -241,17 +241,11 @@ def _check_config_matches(run_dir: Path, saved: dict, recorded: dict | None) -> 
             defaults[f.name] = f.default_factory()
     # the settings both hold, and those one of them lacks that have a default
     keys = set(saved) & set(recorded) | (set(saved) ^ set(recorded)) & set(defaults)
-    changed = [
-        f"{key} {json.dumps(recorded.get(key, defaults.get(key)))} -> "
-        f"{json.dumps(saved.get(key, defaults.get(key)))}"
-        for key in sorted(keys - UNRECORDED_SETTINGS)
-        if not _same_setting(
-            key,
-            saved.get(key, defaults.get(key)),
-            recorded.get(key, defaults.get(key)),
-            saved.get("env_id"),
-        )
-    ]
+    changed = []
+    for key in sorted(keys - UNRECORDED_SETTINGS):
+        now, then = saved.get(key, defaults.get(key)), recorded.get(key, defaults.get(key))
+        if not _same_setting(key, now, then, saved.get("env_id")):
+            changed.append(f"{key} {json.dumps(then)} -> {json.dumps(now)}")
     if changed:
         raise checkpoint.CheckpointError(
             f"{run_dir}/config.json does not match the run its checkpoint recorded "
