@@ -300,6 +300,26 @@ def test_job_cost_bounds_the_simulator_steps_of_a_job():
     assert job_cost(Job("Swimmer-v5", algo, 0, 1, 10)).training == 50_000_000
 
 
+def test_time_left_counts_the_candidates_icem_simulates(tmp_path):
+    # planners.toml's Swimmer: an iCEM episode that used its whole bound made an unplayed
+    # CMA-ES job's episodes read at a third of theirs, since iCEM's population shrinks
+    from prhea.experiment import Algo, Job, TimeLeft, job_cost
+
+    # Swimmer: D = 5 x 2 = 10, NP = 20 given; iCEM asks for int(20 x 1.25^-g), at least
+    # 2 x 4 elites: 20, 16, 12, 10 over NG = 4 (CMA-ES: 4 x 20)
+    icem = Algo(
+        "i", "rhea", horizon=5, generations=4, planner={"optimizer": "icem", "population_size": 20}
+    )
+    cmaes = Algo("c", "rhea", horizon=5, generations=4, planner={"population_size": 20})
+    jobs = [Job("Swimmer-v5", algo, 0, 2, 10) for algo in (icem, cmaes)]
+    assert [job_cost(job).episode_bound for job in jobs] == [10 * 5 * 58, 10 * 5 * 80]
+    (tmp_path / jobs[0].key / "episodes").mkdir(parents=True)
+    episode = {"sim_steps": 10 * 5 * 58, "wall_s": 1.0}  # Swimmer never falls
+    (tmp_path / jobs[0].key / "episodes" / "episode0.json").write_text(json.dumps(episode))
+    expected = {job.key: steps for job, _, steps in TimeLeft(jobs, tmp_path).jobs_files()}
+    assert expected == {jobs[0].key: 10 * 5 * 58, jobs[1].key: 10 * 5 * 80}
+
+
 def test_training_progress_ignores_a_row_being_written(tmp_path):
     from prhea.experiment import training_progress
 

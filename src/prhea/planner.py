@@ -13,6 +13,7 @@ rollouts and adds gamma^L V(s_L) to the fitness; the loop itself is the same.
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from dataclasses import dataclass
@@ -84,6 +85,37 @@ def population_size(config: PlannerConfig, action_dim: int) -> int:
             "size or lower the elites"
         )
     return size
+
+
+@functools.cache
+def candidates_per_cycle(config: PlannerConfig, action_dim: int) -> int:
+    """The candidates a planner with `config` simulates in one cycle without a prior: the
+    rows its optimiser asks for over NG generations (NG x NP, but fewer for iCEM, whose
+    population shrinks). Counted by asking for them, with made-up fitness (no optimiser's
+    population size depends on it), so that it is the schedule `Planner.plan` runs."""
+    size = population_size(config, action_dim)
+    controls = Controls(
+        config.horizon,
+        -np.ones(action_dim),
+        np.ones(action_dim),
+        config.knots,
+        config.interpolation,
+    )
+    optimizer = make_optimizer(config.optimizer, **config.optimizer_settings())
+    problem = Problem(
+        controls.low,
+        controls.high,
+        size,
+        sequence_length=controls.knots,
+        generations=config.generations,
+    )
+    rng = np.random.default_rng(0)
+    state, rows = optimizer.init(problem, {}), 0
+    for _ in range(config.generations):
+        solutions, state = optimizer.ask(state, rng)
+        rows += len(solutions)
+        state = optimizer.tell(state, solutions, -np.sum(solutions**2, axis=1))
+    return rows
 
 
 class Planner:

@@ -21,14 +21,15 @@ import numpy as np
 
 from prhea.config import default_budget
 from prhea.grid import Job
-from prhea.planner import population_size
+from prhea.planner import candidates_per_cycle, population_size
 from prhea.play import episode_limit
 
 
 @dataclass(frozen=True)
 class JobCost:
     """A job's work in simulator steps, known up front: its training budget, and the bound of
-    one evaluation episode, at full length (limit x NG x NP x H)."""
+    one evaluation episode, at full length (limit x H x the candidates of a cycle: NG x NP,
+    fewer for iCEM, `candidates_per_cycle`)."""
 
     training: int
     episode_bound: int
@@ -75,16 +76,20 @@ def _task_facts(task: str) -> tuple[int, Any, float]:
 def job_cost(job: Job) -> JobCost:
     """The simulator steps `job` will spend at most: its training budget (a run saved with
     another trains on to the grid's, `PRHEAKind.train`) and its episodes (a planner's: limit
-    x NG x NP x H; PPO's: one env step per step). PPO's training steps are weighed apart
-    (`TimeLeft.ppo_step_work`): their network updates cost far more than the physics."""
+    x H x its candidates per cycle; PPO's: one env step per step). PPO's training steps are
+    weighed apart (`TimeLeft.ppo_step_work`): their network updates cost far more than the
+    physics."""
     action_dim, spec, _ = _task_facts(job.task)
     limit = job.max_steps or episode_limit(None, spec)
     if job.algo.kind == "ppo":
         episode_bound = limit
     else:
         config = job.planner_config()
-        population = population_size(config, action_dim)
-        episode_bound = limit * config.generations * population * config.horizon
+        candidates = candidates_per_cycle(config, action_dim)
+        if job.algo.kind == "prhea" and config.knots is not None:
+            # generation 1 also simulates the policy rollouts that the knots are fitted to
+            candidates += population_size(config, action_dim) - 1
+        episode_bound = limit * candidates * config.horizon
     return JobCost(job.budget, episode_bound, job.episodes)
 
 
@@ -179,8 +184,9 @@ class TimeLeft:
     evaluation episode not yet played is expected to cost what the finished episodes of the
     same task and algorithm cost on average (Hopper's RHEA episodes end early). Before
     there are any, a planner's episode is expected to use the same share of its bound
-    (limit x NG x NP x H) as the task's other planners' episodes, the largest such share
-    (Humanoid's RHEA H=20 episodes fall within about 90 of their 1000 steps, and simulate
+    (`JobCost.episode_bound`, which counts iCEM's shrinking population, so that the share
+    is what the task's falls leave) as the task's other planners' episodes, the largest
+    such share (Humanoid's RHEA H=20 episodes fall within about 90 of their 1000 steps, and simulate
     7% of their bound), else its full-length bound. The speed is the work the jobs' files
     record per second of their wall time, one job at a time; it is steadier than the rate
     of the last minutes, which moves in steps of whole training or evaluation episodes.
