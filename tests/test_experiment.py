@@ -271,6 +271,39 @@ def test_an_unreadable_job_file_is_one_error_before_any_work(tmp_path):
             run_experiment(load_grid(grid), tmp_path / "out", workers=1)
 
 
+def test_a_damaged_results_or_episode_file_is_one_error_that_says_how_to_recover(tmp_path):
+    from prhea.experiment import ExperimentError, grid_status, load_grid, run_experiment
+    from prhea.report import ReportError, load_results, reward_trace
+
+    grid_path = tmp_path / "grid.toml"
+    grid_path.write_text(
+        "tasks = ['Hopper-v5']\nseeds = [0]\nepisodes = 1\nmax_steps = 2\n"
+        "[[algos]]\nname = 'r'\nalgo = 'rhea'\nhorizon = 3\ngenerations = 1\n"
+    )
+    grid, out = load_grid(grid_path), tmp_path / "out"
+    run_experiment(grid, out, workers=1)
+    results = out / "Hopper-v5/r/seed0/results.json"
+    played = json.loads(results.read_text())
+    for text, needle in (("{", "is unreadable"), ("{}", "lacks task"), ("[]", "no list")):
+        results.write_text(text)
+        for read in (
+            lambda: run_experiment(grid, out, workers=1),
+            lambda: grid_status(grid, out),
+            lambda: load_results(out),
+        ):
+            with pytest.raises(ExperimentError, match=needle) as failed:
+                read()
+            assert "delete it, and rerun the grid" in str(failed.value)
+    # as the message says: without it, a rerun writes it again from the episode's files
+    results.unlink()
+    run_experiment(grid, out, workers=1)
+    assert json.loads(results.read_text())["episodes"] == played["episodes"]
+    episode = out / "Hopper-v5/r/seed0/episodes/episode0.npz"
+    episode.write_bytes(episode.read_bytes()[:300])
+    with pytest.raises(ReportError, match="episode0.npz is unreadable .* plays that episode"):
+        reward_trace(out, load_results(out), "Hopper-v5", tmp_path / "trace.png")
+
+
 def test_an_interrupted_job_replays_only_its_unfinished_episodes(tmp_path, monkeypatch):
     from prhea import evaluate
     from prhea.experiment import Algo, Job, run_job

@@ -211,7 +211,8 @@ def test_prhea_plays_with_the_optimiser_and_knots_its_networks_trained_with(tmp_
     trained = run_cli(
         "train", "InvertedPendulum-v5", "--optimizer", "icem", "--elites", "3", "--knots", "2",
         "--interpolation", "linear", "--horizon", "4", "--budget", "300", "--replay-start",
-        "20", "--out", str(run), "--no-progress",
+        "20", "--out", str(run), "--no-progress", "--gamma", "0.9", "--reward-scale", "0.5",
+        "--value-weight", "0.5",
     )  # fmt: skip
     assert trained.returncode == 0, trained.stderr
     play = ["play", "InvertedPendulum-v5", "--algo", "prhea", "--checkpoint", str(run)]
@@ -219,16 +220,32 @@ def test_prhea_plays_with_the_optimiser_and_knots_its_networks_trained_with(tmp_
     assert result.returncode == 0, result.stderr
     played = json.loads(result.stdout)
     assert (played["optimizer"], played["knots"], played["interpolation"]) == ("icem", 2, "linear")
+    # V was trained on targets of this discount and scale: the fitness keeps them
+    assert (played["gamma"], played["reward_scale"], played["value_weight"]) == (0.9, 0.5, 0.5)
     assert (
         "prhea: planning as the networks were trained (--optimizer icem --elites 3 --knots 2 "
-        "--interpolation linear); options given here win"
+        "--interpolation linear --gamma 0.9 --reward-scale 0.5 --value-weight 0.5); options "
+        "given here win"
+    ) in result.stderr
+    assert played["horizon"] == 20  # H stays the play's own, and the notice says so
+    assert (
+        "the networks were trained with --horizon 4; this plans with --horizon 20 "
+        "--generations 5 (give --horizon 4 to plan as trained)"
     ) in result.stderr
     # options given win, and a choice of optimiser takes none of the trained one's settings
-    result = run_cli(*play, "--max-steps", "2", "--json", "--optimizer", "mppi", "--knots", "3")
+    result = run_cli(
+        *play, "--max-steps", "2", "--json", "--optimizer", "mppi", "--knots", "3", "--gamma",
+        "0.9", "--reward-scale", "0.5", "--value-weight", "0.5", "--horizon", "4",
+    )  # fmt: skip
     assert result.returncode == 0, result.stderr
     played = json.loads(result.stdout)
     assert (played["optimizer"], played["knots"], played["interpolation"]) == ("mppi", 3, "zero")
-    assert "planning as the networks were trained" not in result.stderr
+    assert "networks were trained" not in result.stderr
+    # a run whose config.json cannot be read does not fall back to the defaults quietly
+    (run / "config.json").write_text("{")
+    result = run_cli(*play, "--max-steps", "2")
+    assert result.returncode == 2 and "config.json is unreadable" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_the_examples_own_task_plays_through_its_env_copies():

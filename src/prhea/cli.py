@@ -753,11 +753,15 @@ def _say_env_kwargs(args: argparse.Namespace, used: dict[str, Any], trained: dic
 
 
 def _plan_as_trained(args: argparse.Namespace) -> None:
-    """p-RHEA plays with the optimiser and control parametrisation its networks were trained
-    with (a run directory records them), for those not given on the command line, and says
-    so: a policy fitted to iCEM over knots is not CMA-ES's per step. H and NG stay the
-    play's own (20 and 5 by default, the paper's). A checkpoint file records them in its
-    header; the shipped priors are all CMA-ES per step."""
+    """p-RHEA plays with the planner its networks were trained with (a run directory records
+    it), for the settings not given on the command line, and says so: the optimiser, its
+    settings and the control parametrisation (a policy fitted to iCEM over knots is not
+    CMA-ES's per step), the population size, and the fitness's discount, reward scale,
+    value weight and sigma scale (V was trained on targets of that discount and scale). H
+    and NG stay the play's own (20 and 5 by default, the paper's); where the run's differ,
+    the notice names them. A checkpoint file records them in its header; the shipped priors
+    are all the paper's defaults. A run directory whose config.json cannot be read is an
+    error, not a silent fall back to the defaults."""
     from prhea.checkpoint import CheckpointError, read_header
 
     path = Path(args.checkpoint)
@@ -768,9 +772,18 @@ def _plan_as_trained(args: argparse.Namespace) -> None:
             trained = read_header(path).get("config") or {}
         else:
             return
-    except (OSError, ValueError, KeyError, TypeError, CheckpointError):
-        return  # PlannerAgent names what is wrong with the run
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        if (path / "config.json").is_file():
+            raise UsageError(
+                f"{path / 'config.json'} is unreadable ({type(exc).__name__}: {exc}): it "
+                "records how the networks were trained"
+            ) from None
+        return  # PlannerAgent names what is wrong with the checkpoint
+    except CheckpointError:
+        return
     if not isinstance(trained, dict):
+        if (path / "config.json").is_file():
+            raise UsageError(f"{path / 'config.json'} is unreadable: its config is not a table")
         return
     adopted = {}
     if "optimizer" not in args.explicit and trained.get("optimizer", args.optimizer) != (
@@ -785,11 +798,32 @@ def _plan_as_trained(args: argparse.Namespace) -> None:
         for name, default in (("knots", None), ("interpolation", "zero")):
             if trained.get(name, default) != default:
                 adopted[name] = trained[name]
+    for name in ("population_size", "gamma", "reward_scale", "value_weight", "sigma_scale"):
+        if not hasattr(args, name) or name in args.explicit:
+            continue
+        default = PlannerConfig.__dataclass_fields__[name].default
+        value = trained.get(name, default)
+        current = getattr(args, name)
+        if value != (default if current is None else current):
+            adopted[name] = value
     for name, value in adopted.items():
         setattr(args, name, value)
     if adopted:
         shown = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in adopted.items())
         _say(f"prhea: planning as the networks were trained ({shown}); options given here win")
+    kept = {
+        name: trained[name]
+        for name in ("horizon", "generations")
+        if name not in args.explicit
+        and isinstance(trained.get(name), int)
+        and trained[name] != getattr(args, name)
+    }
+    if kept:
+        shown = " ".join(f"--{name} {value}" for name, value in kept.items())
+        _say(
+            f"prhea: the networks were trained with {shown}; this plans with --horizon "
+            f"{args.horizon} --generations {args.generations} (give {shown} to plan as trained)"
+        )
 
 
 def cmd_play(args: argparse.Namespace) -> int:

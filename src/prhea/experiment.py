@@ -63,6 +63,7 @@ from prhea.timeleft import (
     duration_text,
     job_cost,
     read_job_files,
+    read_results,
     saved_budget,
     time_left_at,
     training_progress,
@@ -231,10 +232,7 @@ def _open_jobs(jobs: list[Job], out: Path, force: bool) -> None:
             shutil.rmtree(folder)
         elif folder.exists():
             results = folder / "results.json"
-            if (
-                results.exists()
-                and len(json.loads(results.read_text())["episodes"]) != job.episodes
-            ):
+            if results.exists() and len(read_results(results)["episodes"]) != job.episodes:
                 # more episodes asked for: the job plays the missing ones; fewer: its results
                 # are written again from the first ones' files
                 results.unlink()
@@ -761,7 +759,7 @@ def _run_experiment_locked(
     for job in jobs:
         path = out / job.key / "results.json"
         if path.exists():
-            results[job.key] = json.loads(path.read_text())
+            results[job.key] = read_results(path)
         else:
             pending.append(job)
     try:

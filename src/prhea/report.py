@@ -7,6 +7,7 @@ import hashlib
 import json
 import math
 import sys
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -14,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from prhea.config import default_budget
-from prhea.experiment import duration_text, saved_budget, training_progress
+from prhea.experiment import duration_text, read_results, saved_budget, training_progress
 from prhea.files import atomic_write_bytes, save_png
 from prhea.grid import PPO_BUDGET, Grid, grid_from_json, jobs_of
 from prhea.sim.userenv import resolve_env_kwargs
@@ -76,7 +77,7 @@ def load_results(experiment: Path) -> list[dict]:
     """Finished jobs' results, in the grid's order of tasks, algorithms and seeds, and only
     the grid's jobs where it is known (`grid.json`): a directory of a job since removed from
     the grid does not count."""
-    results = [json.loads(p.read_text()) for p in sorted(experiment.glob("*/*/seed*/results.json"))]
+    results = [read_results(p) for p in sorted(experiment.glob("*/*/seed*/results.json"))]
     grid = load_grid_json(experiment)
     if grid is not None:
         keys = [job.key for job in jobs_of(grid)]
@@ -735,6 +736,20 @@ def _first_episode(experiment: Path, result: dict) -> Path:
     return _run_dir(experiment, result) / "episodes" / "episode0.npz"
 
 
+def _episode_arrays(path: Path, *names: str) -> list[np.ndarray]:
+    """The arrays `names` of a saved evaluation episode; a file that cannot be read back is
+    a ReportError that says how to play the episode again."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return [f[name] for name in names]
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise ReportError(
+            f"{path} is unreadable ({type(exc).__name__}: {exc}); delete it, "
+            f"{path.with_suffix('.json').name} beside it and {path.parents[1] / 'results.json'}"
+            ", and rerun the grid: it plays that episode again"
+        ) from None
+
+
 def reward_trace(experiment: Path, results: list[dict], task: str, out: Path) -> bool:
     """Figure 3: per-step reward x 10 and cumulative reward over one episode of `task`, one
     panel per algorithm (the first seed's first evaluation episode)."""
@@ -754,8 +769,7 @@ def reward_trace(experiment: Path, results: list[dict], task: str, out: Path) ->
         len(firsts), 1, figsize=(8, 3 * len(firsts)), squeeze=False, sharex=True, sharey=True
     )  # one scale, so that the algorithms compare at a glance
     for ax, (algo, path) in zip(axes[:, 0], firsts.items(), strict=True):
-        with np.load(path, allow_pickle=False) as f:
-            rewards = f["rewards"]
+        (rewards,) = _episode_arrays(path, "rewards")
         steps = np.arange(1, len(rewards) + 1)
         ax.plot(steps, 10 * rewards, color="tab:blue", lw=0.8, label="reward per step x 10")
         ax.plot(steps, np.cumsum(rewards), color="tab:red", label="cumulative reward")
@@ -811,8 +825,8 @@ def videos(
             written.append(target)
             continue
         sources.pop(target.name, None)
-        with np.load(path, allow_pickle=False) as f:
-            actions, seed = f["actions"], int(f["seed"])
+        actions, seed = _episode_arrays(path, "actions", "seed")
+        seed = int(seed)
         env = gym.make(  # the job's env (its model file, frame skip)
             r["task"],
             render_mode="rgb_array",

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from prhea.config import default_budget
-from prhea.grid import Job
+from prhea.grid import ExperimentError, Job
 from prhea.planner import candidates_per_cycle, population_size
 from prhea.play import episode_limit
 
@@ -103,12 +103,38 @@ def saved_budget(folder: Path) -> int | None:
     return int(config["budget"]) or default_budget(config["env_id"])
 
 
+RESULT_KEYS = ("task", "algo", "kind", "seed", "episodes")
+EPISODE_KEYS = ("seed", "return", "length", "sim_steps")
+
+
+def read_results(path: Path) -> dict[str, Any]:
+    """A finished job's `results.json`; one that cannot be read back (cut short, edited by
+    hand) is an ExperimentError that says how to recover: without it, a rerun of the grid
+    writes it again from the episodes' own files, playing only those that are missing."""
+    remedy = f"delete it, and rerun the grid to write it again from {path.parent / 'episodes'}"
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ExperimentError(f"{path} is unreadable ({exc}); {remedy}") from None
+    episodes = data.get("episodes") if isinstance(data, dict) else None
+    missing = [key for key in RESULT_KEYS if key not in data] if isinstance(data, dict) else []
+    if not isinstance(episodes, list) or missing:
+        what = f"lacks {', '.join(missing)}" if missing else "has no list of episodes"
+        raise ExperimentError(f"{path} {what}; {remedy}")
+    for i, episode in enumerate(episodes):
+        if not isinstance(episode, dict) or any(key not in episode for key in EPISODE_KEYS):
+            raise ExperimentError(
+                f"{path}: episode {i} lacks one of {', '.join(EPISODE_KEYS)}; {remedy}"
+            )
+    return data
+
+
 def read_job_files(folder: Path) -> JobFiles:
     """A job folder's progress; a folder that does not exist yet shows nothing done."""
     trained, training_s = training_progress(folder / "train")
     results = folder / "results.json"
     if results.exists():
-        episodes = json.loads(results.read_text())["episodes"]
+        episodes = read_results(results)["episodes"]
     else:
         paths = sorted((folder / "episodes").glob("episode*.json"))
         episodes = [json.loads(path.read_text()) for path in paths]
