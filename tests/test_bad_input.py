@@ -52,6 +52,17 @@ def run_cli(*args):
         (["train", "Hopper-v5", "--budget", "1", "--seed", str(2**63)], "--seed"),
         # MuJoCo's human viewer aborts the process without a display; prhea renders itself
         (["play", "Hopper-v5", "--env-kwargs", "render_mode:human"], "render_mode is not"),
+        # which of two values was meant is not for prhea to guess, in one use or two
+        (["play", "Hopper-v5", "--env-kwargs", "frame_skip:5", "frame_skip:4"], "given twice"),
+        (
+            ["play", "Hopper-v5", "--env-kwargs", "frame_skip:5", "--env-kwargs", "frame_skip:4"],
+            "frame_skip is given twice",
+        ),
+        # a literal cut short is not taken for text (a path), which the env then refuses
+        (
+            ["play", "Hopper-v5", "--env-kwargs", "healthy_z_range:(0.5,"],
+            "'(0.5,' is not a whole Python literal",
+        ),
         (["experiment", "examples/tiny.toml", "--status", "--force"], "--status runs nothing"),
         # iCEM's default of 4 elites, as many as the samples asked for
         (

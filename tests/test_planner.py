@@ -182,3 +182,22 @@ def test_prior_hook_seeds_generation_one_and_adds_the_value_term(falls, weight):
     value = 0.0 if falls else config.gamma**result.length * 2.0  # s_L is not terminal: V = 2
     assert np.isclose(result.fitness, rewards + weight * value, rtol=1e-12)
     assert np.isclose(result.returns[0], rewards + value, rtol=1e-12)
+
+
+def test_an_episodes_wall_time_leaves_out_its_video_frames():
+    # `play --video` renders a frame after every step: timings compared with and without a
+    # video must not differ by the rendering
+    import time
+
+    env, model = hopper(threads=1)
+    config = PlannerConfig(horizon=3, generations=1)
+    frames = []
+    episode = play_episode(
+        env,
+        Planner(model, config, np.random.default_rng(0)),
+        seed=0,
+        max_steps=3,
+        on_frame=lambda: frames.append(time.sleep(0.2)),
+    )
+    assert len(frames) == 4  # after the reset and after each step
+    assert episode.wall_s < 0.2, episode.wall_s  # 0.8 s of frames, a few ms of planning

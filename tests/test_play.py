@@ -206,6 +206,24 @@ def test_play_says_when_the_networks_were_saved_where_the_arithmetic_differs(tmp
     assert "OPENBLAS_CORETYPE=Elsewhere runs that machine's BLAS kernels here" in result.stderr
 
 
+def test_play_warns_when_the_networks_never_learned(tmp_path):
+    # a budget spent before replay_start samples leaves the initial networks
+    run = tmp_path / "run"
+    trained = run_cli(
+        "train", "InvertedPendulum-v5", "--budget", "10", "--out", str(run), "--no-progress",
+        "--threads", "1",
+    )  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    warning = "warning: these networks never learned"
+    for checkpoint, warned in ((str(run), True), ("pretrained", False)):
+        result = run_cli(
+            "play", "InvertedPendulum-v5", "--algo", "prhea", "--checkpoint", checkpoint,
+            "--max-steps", "2", "--threads", "1", "--no-progress",
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        assert (warning in result.stderr) == warned, result.stderr
+
+
 def test_prhea_plays_with_the_optimiser_and_knots_its_networks_trained_with(tmp_path):
     run = tmp_path / "run"
     trained = run_cli(

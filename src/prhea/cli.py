@@ -280,6 +280,11 @@ def _key_value(text: str) -> tuple[str, Any]:
     try:
         parsed = ast.literal_eval(value)
     except (ValueError, SyntaxError):
+        if value[:1] in "([{'\"":  # meant as a literal, not as text such as a path
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: {value!r} is not a whole Python literal (a number, True, "
+                "(0.8, 2.0), 'text')"
+            ) from None
         parsed = value
     try:
         json.dumps(parsed)  # they are recorded in trajectories, checkpoints and configs
@@ -289,9 +294,15 @@ def _key_value(text: str) -> tuple[str, Any]:
 
 
 class _KeyValues(argparse.Action):
+    """KEY:VALUE pairs into one dict, over every use of the option; a key given twice is
+    an error (which value was meant is not for prhea to guess)."""
+
     def __call__(self, parser, namespace, values, option_string=None) -> None:
         merged = dict(getattr(namespace, self.dest, None) or {})
-        merged.update(values)
+        for key, value in values:
+            if key in merged:
+                parser.error(f"argument {option_string}: {key} is given twice")
+            merged[key] = value
         setattr(namespace, self.dest, merged)
 
 
@@ -700,6 +711,18 @@ def _progress(total: int | None, desc: str, disable: bool, **options):
     return tqdm(total=total, desc=desc, file=sys.stderr, disable=disable, leave=False, **options)
 
 
+def _say_never_learned(header: dict) -> None:
+    """A line when a training checkpoint's networks never made an update (its run ended
+    before the replay buffer held replay_start samples): p-RHEA then plans with the
+    initial networks, which a user would not guess from a run directory."""
+    counters = header.get("counters")
+    if isinstance(counters, dict) and counters.get("updates") == 0:
+        _say(
+            "prhea: warning: these networks never learned (their training ended before the "
+            "replay buffer held replay_start samples): p-RHEA plans with the initial networks"
+        )
+
+
 def _say_numerics(saved_on: dict | None) -> None:
     """A line when the networks were saved on a machine whose arithmetic differs from this
     one's: a seed's returns then differ from the ones measured there (the value's matrix
@@ -858,6 +881,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     if args.algo == "prhea":
         _say_env_kwargs(args, agent.env_kwargs, agent.trained_env_kwargs)
         _say_numerics(agent.trained_numerics)
+        _say_never_learned(agent.trained_header)
     max_steps = args.max_steps or agent.episode_limit
     episodes, saved = [], []
     planner = _planner_settings(config, agent.population_size)
@@ -1250,11 +1274,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.generations is None:
         args.generations = 5 if args.checkpoint else 20
     if args.checkpoint is not None:  # time the planner as `play --checkpoint` plays it
-        _plan_as_trained(args)
-        if not args.env_kwargs:
-            from prhea.checkpoint import env_kwargs_options, load_for, trained_env_kwargs
+        from prhea.checkpoint import env_kwargs_options, load_for, trained_env_kwargs
 
-            args.env_kwargs = trained_env_kwargs(load_for(args.checkpoint, args.env_id)[0])
+        _plan_as_trained(args)
+        header = load_for(args.checkpoint, args.env_id)[0]
+        _say_never_learned(header)
+        if not args.env_kwargs:
+            args.env_kwargs = trained_env_kwargs(header)
             if args.env_kwargs:
                 shown = " ".join(env_kwargs_options(args.env_kwargs))
                 _say(f"prhea: timing in the env the networks trained in (--env-kwargs {shown})")

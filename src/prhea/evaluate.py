@@ -52,6 +52,8 @@ class PlannerAgent:
         # plays in, are needed before the env is made, the weights after
         saved = load_for(checkpoint, env_id) if checkpoint is not None else None
         self.trained_env_kwargs = trained_env_kwargs(saved[0]) if saved else {}
+        self.trained_header: dict = saved[0] if saved else {}
+        """The checkpoint's header (empty for RHEA): its run's config and counters."""
         self.trained_numerics: dict | None = saved[0].get("numerics") if saved else None
         """`checkpoint.numerics()` of the machine the networks were saved on (None: RHEA, or
         a checkpoint from before it was recorded)."""

@@ -135,7 +135,8 @@ def play_episode(
     """Play one episode from `env.reset(seed=seed)`, planning every step.
 
     `on_step(step, running_return, sim_steps, sim_steps_per_s)` is called after each step;
-    `on_frame()` after the reset and after each step (to record a video). `start` continues
+    `on_frame()` after the reset and after each step (to record a video; its time is not
+    counted in the episode's `wall_s`). `start` continues
     an episode saved part way (its actions are replayed in the env, which must give the
     same rewards, then the planner's warm start and carry are restored; the caller restores
     the planner's generator); `on_partial(partial)` is called after each step with the
@@ -153,15 +154,17 @@ def play_episode(
         actions, rewards = list(start.actions), [float(r) for r in start.rewards]
         sim_steps, wall_before = start.sim_steps, start.wall_s
         planner.load_state_arrays(start.planner_state)
-    started = time.perf_counter() - wall_before
+    started = time.perf_counter() - wall_before  # moved on by the frames' rendering time
     for step in range(len(actions), max_steps):
         plan = planner.plan(planner.model.capture(data))
         action = plan.actions[0]
         _, reward, terminated, truncated, _ = env.step(action)
         check_reward(reward, plan.rewards[0], f"step {step}", tolerance)
         planner.advance(1)
-        if on_frame is not None:
+        if on_frame is not None:  # a video's frames are not the episode's wall time
+            rendering = time.perf_counter()
             on_frame()
+            started += time.perf_counter() - rendering
         actions.append(action)
         rewards.append(float(reward))
         sim_steps += plan.sim_steps
