@@ -128,6 +128,12 @@ def test_bench_of_a_corrupt_training_run_names_the_run(tmp_path):
     assert trained.returncode == 0, trained.stderr
     # 2000 simulator steps execute a few dozen actions: the networks never learned
     assert "note: learning never started: it waits for 5000 samples" in trained.stderr
+    assert "raise --budget or lower --replay-start" in trained.stderr
+    # a resumed run keeps its --replay-start, so the advice is only the budget's
+    resumed = run_cli("train", "--resume", str(run), "--no-progress")
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"train on with --resume {run} --budget N" in resumed.stderr, resumed.stderr
+    assert "lower --replay-start" not in resumed.stderr
     data = (run / "checkpoint.npz").read_bytes()
     (run / "checkpoint.npz").write_bytes(data[: len(data) // 2])
     result = run_cli("bench", "InvertedPendulum-v5", "--training", str(run), "--cycles", "2")

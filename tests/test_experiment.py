@@ -681,6 +681,42 @@ def _stop_while_training(process, task_dir):
             time.sleep(0.1)
 
 
+def test_a_grid_runs_on_the_threads_it_is_given(tmp_path, monkeypatch):
+    # `prhea experiment --threads N` holds a grid to N cores of a shared machine: its jobs
+    # run WORKERS at a time (one per thread by default), on N / WORKERS threads each
+    from concurrent.futures import Future
+
+    from prhea import experiment
+    from prhea.experiment import Algo, Grid, run_experiment, run_job
+
+    pools, threads_given = [], []
+
+    class Pool:  # runs each job here, at once, with the threads the grid gives it
+        def __init__(self, max_workers, **kwargs):
+            pools.append(max_workers)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def submit(self, fn, job, folder, out, threads):
+            threads_given.append(threads)
+            future = Future()
+            future.set_result(run_job(job, Path(folder), threads))
+            return future
+
+    monkeypatch.setattr(experiment, "ProcessPoolExecutor", Pool)
+    algo = Algo("r", "rhea", horizon=3, generations=1)
+    grid = Grid("g", ("Hopper-v5",), (algo,), (0, 1, 2), episodes=1, max_steps=2)
+    for cores, workers, expected in ((3, None, (3, [1, 1, 1])), (4, 2, (2, [2, 2, 2]))):
+        pools.clear(), threads_given.clear()
+        out = tmp_path / f"out{cores}"
+        assert len(run_experiment(grid, out, workers=workers, cores=cores)) == 3
+        assert (pools[0], threads_given) == expected
+
+
 def test_status_says_where_each_job_stands(tmp_path):
     from prhea.experiment import Algo, Grid, grid_status
 

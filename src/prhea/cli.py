@@ -579,9 +579,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers",
         type=_at_least(1, MAX_THREADS),
         default=None,
-        help="jobs at a time (default: one per core); each job gets this machine's cores / "
-        "WORKERS threads (with --ray ADDRESS, each task asks the cluster for that many CPUs: "
-        "choose WORKERS so that a task fits a node)",
+        help="jobs at a time (default: one per core of --threads); each job gets THREADS / "
+        "WORKERS simulation threads (with --ray ADDRESS, each task asks the cluster for that "
+        "many CPUs: choose WORKERS so that a task fits a node)",
+    )
+    experiment.add_argument(
+        "--threads",
+        type=_at_least(1, MAX_THREADS),
+        default=None,
+        help="simulation threads in all, split between the jobs running at once (default: "
+        "all cores available to this process), e.g. to leave cores of a shared machine free",
     )
     experiment.add_argument(
         "--ray",
@@ -1131,10 +1138,14 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"{losses[1]:.3g}); its networks are not usable: lower --learning-rate"
         )
     if done and len(trainer.buffer) < start:  # the networks are still the initial ones
+        remedy = (
+            f"train on with --resume {trainer.run_dir} --budget N (a run keeps its --replay-start)"
+            if args.resume is not None
+            else "raise --budget or lower --replay-start"
+        )
         _say(
             f"prhea: note: learning never started: it waits for {start} samples (one per "
-            f"executed step) and the run executed {len(trainer.buffer)}; raise --budget or "
-            "lower --replay-start"
+            f"executed step) and the run executed {len(trainer.buffer)}; {remedy}"
         )
     print(trainer.run_dir)
     return 0 if done else 130  # stopped by a signal, as every other command's Ctrl-C
@@ -1192,7 +1203,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.status:
         from prhea.experiment import grid_status
 
-        print("\n".join(grid_status(grid, out, args.workers, tuple(args.only))))
+        print("\n".join(grid_status(grid, out, args.workers, tuple(args.only), args.threads)))
         return 0
     if args.ray not in (None, "local"):
         from prhea.experiment import _check_reachable
@@ -1211,7 +1222,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         bar.refresh()
 
     results = run_experiment(
-        grid, out, args.workers, progress, args.ray, args.force, tuple(args.only)
+        grid, out, args.workers, progress, args.ray, args.force, tuple(args.only), args.threads
     )
     bar.close()
     jobs = f"{len(results)} job{'s' * (len(results) != 1)}"

@@ -246,14 +246,18 @@ def _open_jobs(jobs: list[Job], out: Path, force: bool) -> None:
 
 
 def grid_status(
-    grid: Grid, out: Path, workers: int | None = None, only: tuple[str, ...] = ()
+    grid: Grid,
+    out: Path,
+    workers: int | None = None,
+    only: tuple[str, ...] = (),
+    cores: int | None = None,
 ) -> list[str]:
     """Where a grid stands, as lines for a person: each job's training steps and episodes,
     and the time left at the speed the jobs' files record (per job, as they ran); `only`
     selects jobs as `run_experiment`'s does."""
     every = jobs_of(grid)
     jobs = select_jobs(every, only)
-    workers = max(1, min(workers or default_threads(), len(jobs)))
+    workers = max(1, min(workers or cores or default_threads(), len(jobs)))
     time_left = TimeLeft(jobs, out, every)
     rows = time_left.jobs_files()  # read once, so that all the lines agree
     _, left = time_left.work(rows)
@@ -718,9 +722,11 @@ def run_experiment(
     ray_address: str | None = None,
     force: bool = False,
     only: tuple[str, ...] = (),
+    cores: int | None = None,
 ) -> list[dict[str, Any]]:
     """Run every unfinished job of `grid` under `out` (or those that `only`'s patterns
-    select, `select_jobs`), `workers` at a time, holding `out`'s lock. Job directories
+    select, `select_jobs`), `workers` at a time, on `cores` simulation threads in all
+    (default: the cores this process may run on), holding `out`'s lock. Job directories
     whose settings differ from the grid's are refused, or with `force` deleted and rerun
     (`changed_jobs`).
 
@@ -737,7 +743,7 @@ def run_experiment(
     if ray_address not in (None, "local"):
         _check_reachable(ray_address)
     with locked(out, "experiment directory"):
-        return _run_experiment_locked(grid, jobs, out, workers, progress, ray_address, force)
+        return _run_experiment_locked(grid, jobs, out, workers, progress, ray_address, force, cores)
 
 
 def _run_experiment_locked(
@@ -748,10 +754,11 @@ def _run_experiment_locked(
     progress: Callable[[int, int, int, float], None] | None,
     ray_address: str | None,
     force: bool,
+    cores: int | None,
 ) -> list[dict[str, Any]]:
     _open_jobs(jobs, out, force)
     atomic_write_bytes(out / "grid.json", json.dumps(asdict(grid), indent=1).encode())
-    cores = default_threads()
+    cores = cores or default_threads()
     workers = max(1, min(workers or cores, len(jobs)))
     threads = max(1, cores // workers)
     results: dict[str, dict[str, Any]] = {}
@@ -789,7 +796,9 @@ def _run_experiment_locked(
     report(0, workers)
     if ray_address is not None:
         with _sigterm_interrupts():  # so that a SIGTERM still shuts Ray down
-            for job, outcome in _run_on_ray(pending, out, threads, ray_address, report):
+            # a Ray of its own runs `workers` tasks at once, as the pool would
+            ray_cpus = workers * threads
+            for job, outcome in _run_on_ray(pending, out, threads, ray_address, report, ray_cpus):
                 finished(job, outcome)
         report(0, workers)
         return _all_results(jobs, results, failed)
@@ -884,18 +893,19 @@ def _sigterm_interrupts() -> Iterator[None]:
         yield
 
 
-def _init_ray(ray: Any, address: str) -> None:
-    """Connect to the Ray cluster at `address`, or start one here ("local") of this
-    machine's cores, whose workers run at the user's own priority (Ray's default is nice
-    15, and beside any other busy process a grid's Ray workers would crawl: seen here, a
-    4-job grid that takes a minute did not finish in 10 with 6 processes beside it)."""
+def _init_ray(ray: Any, address: str, cores: int | None = None) -> None:
+    """Connect to the Ray cluster at `address`, or start one here ("local") of `cores` CPUs
+    (default: this machine's cores), whose workers run at the user's own priority (Ray's
+    default is nice 15, and beside any other busy process a grid's Ray workers would crawl:
+    seen here, a 4-job grid that takes a minute did not finish in 10 with 6 processes
+    beside it)."""
     before = signal.getsignal(signal.SIGTERM)
     if address == "local":
         ray.init(
             # a new Ray of this machine's own, even where a cluster runs here: without an
             # address Ray joins it, and refuses num_cpus then
             address="local",
-            num_cpus=default_threads(),
+            num_cpus=cores or default_threads(),
             include_dashboard=False,
             log_to_driver=False,
             _system_config={"worker_niceness": 0},
@@ -978,7 +988,12 @@ def _make_sink(ray: Any) -> Any:
 
 
 def _run_on_ray(
-    jobs: list[Job], out: Path, threads: int, address: str, report: Callable[[int, int], None]
+    jobs: list[Job],
+    out: Path,
+    threads: int,
+    address: str,
+    report: Callable[[int, int], None],
+    cores: int | None = None,
 ):
     """Yield (job, result), or (job, the error it stopped with), as Ray tasks finish; each
     finished task's files are written under `out`.
@@ -992,7 +1007,7 @@ def _run_on_ray(
         import ray
     except ImportError as exc:  # installed (`_check_installed`) but broken
         raise ExperimentError(f"--ray: Ray is installed but does not import ({exc})") from None
-    _init_ray(ray, address)
+    _init_ray(ray, address, cores)
     here = _shares_disk(address)
 
     def synced(key: str | None = None) -> None:
