@@ -56,7 +56,7 @@ def test_tiny_grid_runs_skips_finished_jobs_and_reports(tmp_path, tiny_grid):
     status = run_cli("experiment", str(EXAMPLES / "tiny.toml"), "--out", str(out), "--status")
     assert status.returncode == 0, status.stderr
     assert status.stdout.splitlines()[-1] == "4 of 4 jobs finished"
-    assert "Hopper-v5/prhea-h5/seed1  finished, training 0.03M/0.03M steps" in status.stdout
+    assert "Hopper-v5/prhea-h5/seed1  finished, training 30,000/30,000 steps" in status.stdout
     report = run_cli("report", str(out))
     assert report.returncode == 0, report.stderr
     assert "report: videos" in report.stderr  # its progress bar
@@ -284,7 +284,7 @@ def test_a_damaged_results_or_episode_file_is_one_error_that_says_how_to_recover
     run_experiment(grid, out, workers=1)
     results = out / "Hopper-v5/r/seed0/results.json"
     played = json.loads(results.read_text())
-    for text, needle in (("{", "is unreadable"), ("{}", "lacks task"), ("[]", "no list")):
+    for text, needle in (("{", "is unreadable"), ("{}", "no list of episodes"), ("[]", "no list")):
         results.write_text(text)
         for read in (
             lambda: run_experiment(grid, out, workers=1),
@@ -294,6 +294,9 @@ def test_a_damaged_results_or_episode_file_is_one_error_that_says_how_to_recover
             with pytest.raises(ExperimentError, match=needle) as failed:
                 read()
             assert "delete it, and rerun the grid" in str(failed.value)
+    results.write_text('{"episodes": []}')  # what the report reads of it, named
+    with pytest.raises(ExperimentError, match="lacks task, algo, kind, seed; delete it"):
+        load_results(out)
     # as the message says: without it, a rerun writes it again from the episode's files
     results.unlink()
     run_experiment(grid, out, workers=1)
@@ -754,7 +757,7 @@ def test_status_of_a_training_job(tmp_path):
     (run / "config.json").write_text(json.dumps({"config": config}))
     # begun, no training episode finished yet; the run saved the paper's budget (0), 10M
     assert grid_status(grid, tmp_path)[0].startswith(
-        "Hopper-v5/p/seed0  started, training 0M/10M steps, episodes 0/3, left roughly "
+        "Hopper-v5/p/seed0  started, training 0/10M steps, episodes 0/3, left roughly "
     )
     (run / "progress.csv").write_text("sim_steps,executed_steps,wall_s\n2500000,900,100.0\n")
     line = grid_status(grid, tmp_path)[0]

@@ -193,7 +193,8 @@ def _add_planner_options(parser: argparse.ArgumentParser, generations: int | Non
         "--value-weight",
         type=_non_negative_float,
         default=None,
-        help="for --algo prhea: the weight of the value V(s_L) in a sequence's fitness "
+        help=("for --algo prhea: the" if generations is None else "the")
+        + " weight of the value V(s_L) in a sequence's fitness "
         "(default 1, the paper's; not in the paper otherwise); 0 plans with the policy's "
         "first generation and the H-step return alone",
     )
@@ -306,7 +307,7 @@ class _KeyValues(argparse.Action):
         setattr(namespace, self.dest, merged)
 
 
-def _add_env_kwargs(parser) -> None:
+def _add_env_kwargs(parser, recorded: bool = True) -> None:
     parser.add_argument(
         "--env-kwargs",
         type=_key_value,
@@ -315,8 +316,13 @@ def _add_env_kwargs(parser) -> None:
         default={},
         metavar="KEY:VALUE",
         help="keyword arguments for gymnasium.make, e.g. xml_file:/path/hopper.xml "
-        "frame_skip:5 healthy_z_range:(0.8,2.0); recorded with the trajectories, "
-        "checkpoints and run configs, and used again by replay and --resume",
+        "frame_skip:5 healthy_z_range:(0.8,2.0)"
+        + (
+            "; recorded with the trajectories, checkpoints and run configs, and used again "
+            "by replay and --resume"
+            if recorded
+            else " (default with --checkpoint: those the networks were trained in)"
+        ),
     )
 
 
@@ -403,7 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         metavar="DIR",
         default=None,
-        help="write one .npz per episode (env_id, seed, actions, rewards) into DIR",
+        help="write one .npz per episode into DIR (env_id, seed, actions, rewards, the "
+        "planner's settings as JSON, and env_kwargs where given), which replays exactly in a "
+        "fresh Gymnasium env (prhea.replay_return)",
     )
     play.add_argument(
         "--video",
@@ -697,7 +705,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--cycles",
         type=_at_least(2),
         default=100,
-        help="with --training: training cycles to time (default 100; one more warms up)",
+        help="with --training: training cycles to time, at least 2 (default 100; one more "
+        "warms up)",
     )
     bench.add_argument(
         "--backend",
@@ -707,7 +716,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_optimizer_options(bench)
     _add_threads(bench)
-    _add_env_kwargs(bench)
+    _add_env_kwargs(bench, recorded=False)
     return parser
 
 
@@ -1125,7 +1134,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     done = counters.sim_steps >= budget
     print(
         f"{'finished' if done else 'stopped; resume with --resume'} {trainer.run_dir}: "
-        f"{counters.sim_steps} sim steps, {counters.episodes} episodes, "
+        f"{counters.sim_steps} sim steps, {counters.episodes} "
+        f"episode{'s' * (counters.episodes != 1)}, "
         f"{counters.wall_s:.0f} s ({counters.sim_steps / max(counters.wall_s, 1e-9):.0f} sim "
         f"steps/s, learning {counters.learn_s / max(counters.wall_s, 1e-9):.1%} of the time)",
         file=sys.stderr,
@@ -1322,7 +1332,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         f"{f' over {result.knots} {result.interpolation} knots' if result.knots else ''}): "
         f"H={result.horizon} "
         f"NP={result.population_size} "
-        f"threads={result.threads}, {result.states} states x {result.generations} generations\n"
+        f"threads={result.threads}, {result.states} state{'s' * (result.states != 1)} x "
+        f"{result.generations} generation{'s' * (result.generations != 1)}\n"
         f"  planner        {result.planner:10.0f} sim steps/s\n"
         f"  raw MuJoCo     {result.raw:10.0f} sim steps/s\n"
         f"  Gymnasium loop {result.gym_loop:10.0f} sim steps/s\n"

@@ -245,6 +245,11 @@ def _open_jobs(jobs: list[Job], out: Path, force: bool) -> None:
             atomic_write_bytes(folder / JOB_FILE, json.dumps(job.settings(), indent=1).encode())
 
 
+def _steps_text(steps: int) -> str:
+    """Simulator steps as a person reads them: 20,000, then 1.5M."""
+    return f"{steps:,}" if steps < 100_000 else f"{steps / 1e6:.3g}M"
+
+
 def grid_status(
     grid: Grid,
     out: Path,
@@ -281,8 +286,9 @@ def grid_status(
         parts = ["finished" if files.finished else "started" if files.started else "not started"]
         if cost.training:
             trained = min(files.trained, cost.training)
-            parts.append(f"training {trained / 1e6:.3g}M/{cost.training / 1e6:.3g}M steps")
-        parts.append(f"episodes {len(files.played)}/{cost.episodes}")
+            parts.append(f"training {_steps_text(trained)}/{_steps_text(cost.training)} steps")
+        # a job given fewer episodes keeps its first ones
+        parts.append(f"episodes {min(len(files.played), cost.episodes)}/{cost.episodes}")
         if files.partial is not None and not files.finished:
             steps, _, so_far = files.partial
             parts.append(f"episode {len(files.played) + 1} at step {steps} ({so_far:.1f} so far)")

@@ -73,11 +73,19 @@ class ReportError(ValueError):
     """An experiment directory without results."""
 
 
+# what the report reads of a job's results.json, and of each of its episodes
+RESULT_KEYS = ("task", "algo", "kind", "seed")
+EPISODE_KEYS = ("return", "length", "sim_steps")
+
+
 def load_results(experiment: Path) -> list[dict]:
     """Finished jobs' results, in the grid's order of tasks, algorithms and seeds, and only
     the grid's jobs where it is known (`grid.json`): a directory of a job since removed from
     the grid does not count."""
-    results = [read_results(p) for p in sorted(experiment.glob("*/*/seed*/results.json"))]
+    results = [
+        read_results(p, RESULT_KEYS, EPISODE_KEYS)
+        for p in sorted(experiment.glob("*/*/seed*/results.json"))
+    ]
     grid = load_grid_json(experiment)
     if grid is not None:
         keys = [job.key for job in jobs_of(grid)]
@@ -877,8 +885,8 @@ def write_report(
     written = [out / "tables.md"]
     training, playing = job_time(experiment, results)
     cost = (
-        f"Job time, summed over the {len(results)} finished jobs (a grid runs several at "
-        f"once): training {duration_text(training)}, evaluation episodes "
+        f"Job time, summed over the {len(results)} finished job{'s' * (len(results) != 1)} "
+        f"(a grid runs several at once): training {duration_text(training)}, evaluation episodes "
         f"{duration_text(playing)}, in all {duration_text(training + playing)}.\n"
     )
     budgets = training_budgets(experiment, results)
@@ -900,9 +908,12 @@ def write_report(
     text += "\n" + cost
     unlearned = never_learned(experiment, results)
     if unlearned:
+        many = len(unlearned) > 1
         text += (
-            f"\nNever learned: {', '.join(unlearned)}. Their trainings ended before the replay "
-            "buffer held replay_start samples, so they played with their initial networks.\n"
+            f"\nNever learned: {', '.join(unlearned)}. "
+            f"{'Their trainings' if many else 'Its training'} ended before the replay buffer "
+            f"held replay_start samples, so {'they' if many else 'it'} played with "
+            f"{'their' if many else 'its'} initial networks.\n"
         )
     atomic_write_bytes(written[0], text.encode())
     atomic_write_bytes(out / "summary.csv", summary_csv(results).encode())

@@ -103,28 +103,27 @@ def saved_budget(folder: Path) -> int | None:
     return int(config["budget"]) or default_budget(config["env_id"])
 
 
-RESULT_KEYS = ("task", "algo", "kind", "seed", "episodes")
-EPISODE_KEYS = ("seed", "return", "length", "sim_steps")
-
-
-def read_results(path: Path) -> dict[str, Any]:
-    """A finished job's `results.json`; one that cannot be read back (cut short, edited by
-    hand) is an ExperimentError that says how to recover: without it, a rerun of the grid
-    writes it again from the episodes' own files, playing only those that are missing."""
+def read_results(
+    path: Path, keys: tuple[str, ...] = (), episode_keys: tuple[str, ...] = ("sim_steps",)
+) -> dict[str, Any]:
+    """A finished job's `results.json`, with `keys` and a list of episodes that each have
+    `episode_keys`. One that cannot be read back (cut short, edited by hand) is an
+    ExperimentError that says how to recover: without it, a rerun of the grid writes it
+    again from the episodes' own files, playing only those that are missing."""
     remedy = f"delete it, and rerun the grid to write it again from {path.parent / 'episodes'}"
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise ExperimentError(f"{path} is unreadable ({exc}); {remedy}") from None
-    episodes = data.get("episodes") if isinstance(data, dict) else None
-    missing = [key for key in RESULT_KEYS if key not in data] if isinstance(data, dict) else []
-    if not isinstance(episodes, list) or missing:
-        what = f"lacks {', '.join(missing)}" if missing else "has no list of episodes"
-        raise ExperimentError(f"{path} {what}; {remedy}")
-    for i, episode in enumerate(episodes):
-        if not isinstance(episode, dict) or any(key not in episode for key in EPISODE_KEYS):
+    if not isinstance(data, dict) or not isinstance(data.get("episodes"), list):
+        raise ExperimentError(f"{path} has no list of episodes; {remedy}")
+    missing = [key for key in keys if key not in data]
+    if missing:
+        raise ExperimentError(f"{path} lacks {', '.join(missing)}; {remedy}")
+    for i, episode in enumerate(data["episodes"]):
+        if not isinstance(episode, dict) or any(key not in episode for key in episode_keys):
             raise ExperimentError(
-                f"{path}: episode {i} lacks one of {', '.join(EPISODE_KEYS)}; {remedy}"
+                f"{path}: episode {i} lacks one of {', '.join(episode_keys)}; {remedy}"
             )
     return data
 
