@@ -64,6 +64,9 @@ def run_cli(*args):
             "'(0.5,' is not a whole Python literal",
         ),
         (["experiment", "examples/tiny.toml", "--status", "--force"], "--status runs nothing"),
+        (["experiment", "no/such.toml"], "cannot read grid no/such.toml: No such file or dir"),
+        # a file is no experiment directory, for --status too (it would show nothing done)
+        (["experiment", "examples/tiny.toml", "--status", "--out", "README.md"], "is a file"),
         # iCEM's default of 4 elites, as many as the samples asked for
         (
             ["play", "InvertedPendulum-v5", "--optimizer", "icem", "--population-size", "4"],
@@ -522,3 +525,24 @@ def test_a_bare_prhea_shows_its_commands_and_version_says_which():
 
     shown = run_cli("--version")
     assert shown.returncode == 0 and shown.stdout.strip() == f"prhea {version('prhea')}"
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs CPU affinity (Linux)")
+def test_more_threads_than_cores_is_noted_and_plays_the_same():
+    # a batch system's allocation (or taskset) of one core, and --threads 2
+    core = min(os.sched_getaffinity(0))
+    args = ["play", "Hopper-v5", "--max-steps", "2", "--generations", "1", "--json"]
+    results = []
+    for threads, cores in (("2", {core}), ("1", {core})):
+        result = subprocess.run(
+            [sys.executable, "-m", "prhea.cli", *args, "--threads", threads],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            preexec_fn=lambda cores=cores: os.sched_setaffinity(0, cores),
+        )
+        assert result.returncode == 0, result.stderr
+        noted = "note: --threads 2 is more than the 1 core this process may run on"
+        assert (noted in result.stderr) == (threads == "2"), result.stderr
+        results.append(json.loads(result.stdout)["episodes"][0]["return"])
+    assert results[0] == results[1]

@@ -727,6 +727,19 @@ def _progress(total: int | None, desc: str, disable: bool, **options):
     return tqdm(total=total, desc=desc, file=sys.stderr, disable=disable, leave=False, **options)
 
 
+def _say_oversubscribed(threads: int | None) -> None:
+    """A line when --threads asks for more threads than the cores this process may run on
+    (taskset, a batch system's allocation): they share the cores, which is slower, and the
+    results are the same."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if threads is not None and cores and threads > cores:
+        _say(
+            f"prhea: note: --threads {threads} is more than the {cores} core"
+            f"{'s' * (cores != 1)} this process may run on: the threads share "
+            f"{'them' if cores != 1 else 'it'} (slower; the results are the same)"
+        )
+
+
 def _say_never_learned(header: dict) -> None:
     """A line when a training checkpoint's networks never made an update (its run ended
     before the replay buffer held replay_start samples): p-RHEA then plans with the
@@ -1487,6 +1500,7 @@ def _main(argv: list[str] | None, interrupts: list[int]) -> int:
         args = parser.parse_args(argv)
         if args.command in ("train", "bench", "play"):
             args.explicit = _explicit_options(parser, argv)
+        _say_oversubscribed(getattr(args, "threads", None))
         with interrupts_after():  # the command's own modules: MuJoCo's rollout, JAX
             for module in COMMAND_MODULES[args.command]:
                 importlib.import_module(module)

@@ -666,7 +666,9 @@ def select_jobs(jobs: list[Job], only: tuple[str, ...] = ()) -> list[Job]:
 def check_out(out: Path) -> None:
     """Refuse an experiment directory that is, or lies inside, a directory of another kind
     (a training run, a job's folder; or inside another experiment): its jobs' folders and
-    files would mix with that one's."""
+    files would mix with that one's), and a file."""
+    if Path(out).exists() and not Path(out).is_dir():
+        raise ExperimentError(f"--out {out} is a file; give the experiment a directory")
     for folder in (out, *Path(out).resolve().parents):
         kind = directory_kind(folder)
         if kind is None or (folder is out and kind == "an experiment directory"):

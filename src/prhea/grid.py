@@ -356,7 +356,8 @@ def load_grid(path: Path) -> Grid:
     try:
         raw = tomllib.loads(path.read_text())
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ExperimentError(f"cannot read grid {path}: {exc}") from None
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        raise ExperimentError(f"cannot read grid {path}: {reason}") from None
     top = _Reader(path, raw, "", _GRID_KEYS)
     name = top.name("name", raw.get("name", path.stem))
     tasks = top.names("tasks", required=True)
