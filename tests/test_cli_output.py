@@ -208,3 +208,24 @@ def test_commands_that_never_learn_run_without_jax(tmp_path, args):
     )
     assert run.returncode == (2 if args[0] == "train" else 0), run.stderr
     assert "imported JAX" not in run.stderr
+
+
+def test_a_report_that_cannot_be_written_beside_its_results_asks_for_out(
+    monkeypatch, capsys, tmp_path
+):
+    # an experiment directory one may read and not write (a read-only mount, another
+    # user's results): the error names it and the way out, not a temporary file
+    import errno
+
+    from prhea import report
+
+    def write_report(experiment, *args):
+        raise OSError(errno.EROFS, "Read-only file system", str(experiment / ".tables.md.x.tmp"))
+
+    monkeypatch.setattr(report, "write_report", write_report)
+    assert cli.main(["report", str(tmp_path), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err == (
+        f"prhea: error: cannot write the report in {tmp_path} (Read-only file system): give "
+        "it --out DIR\n"
+    )

@@ -7,6 +7,7 @@ import argparse
 import ast
 import contextlib
 import dataclasses
+import errno
 import importlib
 import json
 import math
@@ -1270,6 +1271,13 @@ def cmd_report(args: argparse.Namespace) -> int:
         written = write_report(
             args.experiment, args.trace_task, not args.no_videos, args.out, progress
         )
+    except OSError as exc:  # an experiment directory one may read but not write
+        if args.out is not None or exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise
+        where = Path(exc.filename).parent if exc.filename else args.experiment
+        raise UsageError(
+            f"cannot write the report in {where} ({exc.strerror}): give it --out DIR"
+        ) from None
     finally:
         if bar is not None:
             bar.close()
