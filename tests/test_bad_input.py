@@ -43,6 +43,10 @@ def run_cli(*args):
         (["play", "Hopper-v5", "--video", "/proc/no/such/dir/v.mp4"], "/proc/no"),
         # refused before the episode is played: an extension the recorder does not write
         (["play", "Hopper-v5", "--max-steps", "1", "--video", "x.avi"], "--video"),
+        (
+            ["play", "Hopper-v5", "--max-steps", "1", "--video", "README.md/v.mp4"],
+            "README.md is a file, not a folder",
+        ),
         # seeds are int64 (JAX keys, saved trajectories): refused before any work
         (["play", "Hopper-v5", "--max-steps", "1", "--seed", str(2**63)], "--seed"),
         (

@@ -1049,6 +1049,9 @@ def _check_video_path(path: Path) -> None:
         with tempfile.TemporaryFile(dir=path.parent):  # the recorder writes its frames there
             pass
     except OSError as exc:  # named by the folder, not by the probe's temporary file
+        blocking = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+        if blocking is not None:
+            raise UsageError(f"--video {path}: {blocking} is a file, not a folder") from None
         raise UsageError(
             f"--video {path}: cannot write in {path.parent} ({exc.strerror})"
         ) from None
