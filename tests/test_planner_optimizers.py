@@ -197,3 +197,26 @@ def test_carry_is_shifted_into_the_next_cycle_and_survives_a_checkpoint(settings
     assert not np.array_equal(restored(old_format).plan(state).actions, expected)
     planner.reset()
     assert not any(k.startswith("carry/") for k in planner.state_arrays())
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [{"optimizer": name} for name in OPTIMIZERS]
+    + [{"optimizer": "icem", "population_size": 30, "knots": 4, "interpolation": "linear"}],
+    ids=[*OPTIMIZERS, "icem-np30-knots"],
+)
+def test_the_candidates_counted_for_the_time_left_are_those_a_cycle_simulates(settings):
+    # `prhea experiment` bounds an episode's work by H x `candidates_per_cycle`; on Swimmer,
+    # whose sequences never stop early, a cycle simulates exactly that
+    from prhea.planner import candidates_per_cycle
+
+    env = make_env("Swimmer-v5")
+    model = make_forward_model(env, 1)
+    config = PlannerConfig(horizon=4, generations=6, **settings)
+    planner = Planner(model, config, np.random.default_rng(0))
+    env.reset(seed=0)
+    for _ in range(2):  # the second cycle starts from the first one's carry
+        plan = planner.plan(model.capture(env.unwrapped.data))
+        assert plan.sim_steps == 4 * candidates_per_cycle(config, model.action_dim)
+        env.step(plan.actions[0])
+        planner.advance(1)
