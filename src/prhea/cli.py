@@ -162,7 +162,11 @@ _positive_float = _float_option(allow_zero=False)
 _non_negative_float = _float_option(allow_zero=True)
 
 
-def _add_planner_options(parser: argparse.ArgumentParser, generations: int | None) -> None:
+def _add_planner_options(
+    parser: argparse.ArgumentParser, generations: int | None, algo: bool
+) -> None:
+    """The planner's options; `generations` is NG's default (None: per algorithm), `algo`
+    whether the command has --algo (play) or is p-RHEA's own (train)."""
     group = parser.add_argument_group("planner (paper defaults)")
     group.add_argument(
         "--horizon", type=_at_least(1), default=20, help="planning horizon H in env steps"
@@ -194,7 +198,7 @@ def _add_planner_options(parser: argparse.ArgumentParser, generations: int | Non
         "--value-weight",
         type=_non_negative_float,
         default=None,
-        help=("for --algo prhea: the" if generations is None else "the")
+        help=("for --algo prhea: the" if algo else "the")
         + " weight of the value V(s_L) in a sequence's fitness "
         "(default 1, the paper's; not in the paper otherwise); 0 plans with the policy's "
         "first generation and the H-step return alone",
@@ -427,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", action="store_true", help="print one JSON object on stdout and nothing else"
     )
     play.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    _add_planner_options(play, generations=None)
+    _add_planner_options(play, generations=None, algo=True)
 
     train = sub.add_parser(
         "train",
@@ -486,7 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
         "built) or jax (one jitted lax.scan, the reference)",
     )
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    _add_planner_options(train, generations=5)
+    _add_planner_options(train, generations=5, algo=False)
     group = train.add_argument_group("learning (Table IV defaults)")
     group.add_argument(
         "--buffer-size", type=_at_least(1), default=20_000, help="replay buffer size V"
@@ -732,8 +736,10 @@ def _say_oversubscribed(threads: int | None) -> None:
     """A line when --threads asks for more threads than the cores this process may run on
     (taskset, a batch system's allocation): they share the cores, which is slower, and the
     results are the same."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    if threads is not None and cores and threads > cores:
+    from prhea.sim.mujoco import default_threads
+
+    cores = default_threads()
+    if threads is not None and threads > cores:
         _say(
             f"prhea: note: --threads {threads} is more than the {cores} core"
             f"{'s' * (cores != 1)} this process may run on: the threads share "

@@ -211,10 +211,11 @@ class TimeLeft:
     there are any, a planner's episode is expected to use the same share of its bound
     (`JobCost.episode_bound`, which counts iCEM's shrinking population, so that the share
     is what the task's falls leave) as the task's other planners' episodes, the largest
-    such share (Humanoid's RHEA H=20 episodes fall within about 90 of their 1000 steps, and simulate
-    7% of their bound), else its full-length bound. The speed is the work the jobs' files
-    record per second of their wall time, one job at a time; it is steadier than the rate
-    of the last minutes, which moves in steps of whole training or evaluation episodes.
+    such share (Humanoid's RHEA H=20 episodes fall within about 90 of their 1000 steps,
+    and simulate 7% of their bound), else its full-length bound. The speed is the work the
+    jobs' files record per second of their wall time, one job at a time; it is steadier
+    than the rate of the last minutes, which moves in steps of whole training or evaluation
+    episodes.
     The time left is the work left at that speed on each of `slots` workers, but no less
     than the largest job's work left on one, which is how a grid ends.
 
