@@ -69,6 +69,12 @@ def run_cli(*args):
         ),
         (["experiment", "examples/tiny.toml", "--status", "--force"], "--status runs nothing"),
         (["experiment", "no/such.toml"], "cannot read grid no/such.toml: No such file or dir"),
+        # an option of several values that took the positional argument says so
+        (
+            ["experiment", "--only", "Hopper-v5/*", "examples/tiny.toml"],
+            "grid (--only takes every word after it: give the positional arguments first)",
+        ),
+        (["play", "--env-kwargs", "frame_skip:5", "Hopper-v5"], "give the env id first"),
         # a file is no experiment directory, for --status too (it would show nothing done)
         (["experiment", "examples/tiny.toml", "--status", "--out", "README.md"], "is a file"),
         # iCEM's default of 4 elites, as many as the samples asked for

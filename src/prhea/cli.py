@@ -97,6 +97,16 @@ class _Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
+        many = [
+            a.option_strings[0] for a in self._actions if a.option_strings and a.nargs in ("+", "*")
+        ]
+        if message.startswith("the following arguments are required") and many:
+            # `--only 'Hopper-v5/*' grid.toml`: the option took the positional as its own
+            names = " and ".join(many)
+            message += (
+                f" ({names} {'takes' if len(many) == 1 else 'take'} every word after "
+                f"{'it' if len(many) == 1 else 'them'}: give the positional arguments first)"
+            )
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
@@ -280,7 +290,10 @@ def _key_value(text: str) -> tuple[str, Any]:
     literal (a number, True, (0.8, 2.0), 'text') or else the text itself (a path)."""
     key, sep, value = text.partition(":")
     if not sep or not key.isidentifier():
-        raise argparse.ArgumentTypeError(f"expected KEY:VALUE, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"expected KEY:VALUE, got {text!r} (--env-kwargs takes every word after it: give "
+            "the env id first)"
+        )
     if key == "render_mode":
         raise argparse.ArgumentTypeError(RENDER_MODE_IS_OURS)
     try:
