@@ -304,3 +304,15 @@ def test_a_partial_episode_from_before_a_planner_field_is_continued(tmp_path):
         agent.config = dataclasses.replace(agent.config, value_weight=0.5)
         with pytest.raises(CheckpointError, match="played with other settings"):
             load_partial(path, 3, np.random.default_rng(1), agent.setup())
+
+
+def test_a_max_steps_beyond_the_envs_time_limit_is_noted_and_reported_as_played():
+    # the env's TimeLimit truncates first: the output says the steps an episode could last
+    result = run_cli(
+        "play", "InvertedPendulum-v5", "--max-steps", "10", "--env-kwargs",
+        "max_episode_steps:5", "--generations", "1", "--threads", "1", "--json",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    played = json.loads(result.stdout)
+    assert (played["max_steps"], played["episodes"][0]["length"]) == (5, 5)
+    assert "--max-steps 10 is more than the env's time limit of 5 steps" in result.stderr

@@ -932,6 +932,12 @@ def cmd_play(args: argparse.Namespace) -> int:
         _say_numerics(agent.trained_numerics)
         _say_never_learned(agent.trained_header)
     max_steps = args.max_steps or agent.episode_limit
+    if max_steps > agent.episode_limit:  # the env's TimeLimit truncates first
+        _say(
+            f"prhea: note: --max-steps {max_steps} is more than the env's time limit of "
+            f"{agent.episode_limit} steps, which ends each episode first"
+        )
+        max_steps = agent.episode_limit
     episodes, saved = [], []
     planner = _planner_settings(config, agent.population_size)
     try:
