@@ -27,6 +27,7 @@ GRID = ROOT / "experiments" / "paper-lite"
 RUNS = [
     "Swimmer-v5=1=experiments/value-target/Swimmer-v5-nstep100-seed1/play-nstep100.json",
     "Swimmer-v5=2=experiments/value-target/Swimmer-v5-nstep100-seed2/play-nstep100.json",
+    "HalfCheetah-v5=0=experiments/value-target/HalfCheetah-v5-nstep100-seed0/play-nstep100.json",
     "HalfCheetah-v5=1=experiments/value-target/HalfCheetah-v5-nstep100-seed1/play-nstep100.json",
     "HalfCheetah-v5=2=experiments/value-target/HalfCheetah-v5-nstep100-seed2/play-nstep100.json",
     "Hopper-v5=0=experiments/value-target/Hopper-v5-nstep100-seed0/play-nstep100.json",
