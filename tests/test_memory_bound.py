@@ -112,3 +112,11 @@ def test_python_api_refuses_too_before_any_simulation(monkeypatch):
     with pytest.raises(MemoryBoundError, match="D=30000"):
         Planner(model, PlannerConfig(horizon=10000), None)
     model.close()
+
+
+def test_sizes_read_as_a_person_reads_them():
+    # a horizon of 20 digits in a grid once read as a GiB figure of 34 digits
+    from prhea.planner import gibibytes
+
+    assert gibibytes(1.5 * 2**30) == "1.5 GiB"
+    assert gibibytes(3.2e24 * 2**30) == "3.2e+24 GiB"

@@ -357,11 +357,17 @@ def check_memory(
     needed = memory_needed(config, model, dim, population_size)
     free = available_memory()
     if sum(needed.values()) > free:
-        gb = {k: v / 2**30 for k, v in needed.items()}
+        gb = {k: gibibytes(v) for k, v in needed.items()}
         raise MemoryBoundError(
             f"H={config.horizon}, NP={population_size} with {config.optimizer} needs about "
-            f"{sum(gb.values()):.1f} GiB ({config.optimizer} state for D={dim}: "
-            f"{gb['optimizer']:.1f} GiB, rollout buffers: {gb['rollouts']:.1f} GiB), more "
-            f"than the {free / 2**30:.1f} GiB free; lower the horizon or the population "
-            "size, or plan over knots"
+            f"{gibibytes(sum(needed.values()))} ({config.optimizer} state for D={dim}: "
+            f"{gb['optimizer']}, rollout buffers: {gb['rollouts']}), more than the "
+            f"{gibibytes(free)} free; lower the horizon or the population size, or plan over "
+            "knots"
         )
+
+
+def gibibytes(n: float) -> str:
+    """Bytes as a person reads them: 1.5 GiB, and 3.2e+24 GiB for a number of 30 digits."""
+    gib = n / 2**30
+    return f"{gib:.1f} GiB" if gib < 1e6 else f"{gib:.2g} GiB"

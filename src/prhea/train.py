@@ -42,7 +42,7 @@ from prhea.files import atomic_write_bytes, directory_kind, keep_rows, save_png
 from prhea.learner import make_learner
 from prhea.locks import DirectoryLock
 from prhea.mlp import LEAK, mlp_forward, param_shapes
-from prhea.planner import Planner, PlanResult, available_memory
+from prhea.planner import Planner, PlanResult, available_memory, gibibytes
 from prhea.play import check_reward, episode_limit
 from prhea.prior import LearnedPrior
 from prhea.sim import make_env, make_forward_model
@@ -277,8 +277,8 @@ def check_buffer_memory(buffer_size: int, obs_dim: int, action_dim: int) -> None
     needed = 4 * buffer_size * (obs_dim + action_dim + 1)
     if needed > available_memory():
         raise MemoryBoundError(
-            f"a replay buffer of {buffer_size} samples needs {needed / 2**30:.1f} GiB, more "
-            f"than the {available_memory() / 2**30:.1f} GiB free; lower the buffer size"
+            f"a replay buffer of {buffer_size} samples needs {gibibytes(needed)}, more "
+            f"than the {gibibytes(available_memory())} free; lower the buffer size"
         )
 
 
