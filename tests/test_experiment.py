@@ -1112,6 +1112,7 @@ def test_the_figures_label_close_budgets_apart_and_mark_unfinished_jobs(tmp_path
     figures["budget.png"].canvas.draw()
     labels = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
     assert labels and len(labels) == len(set(labels)), labels
+    assert len(labels) <= 6, labels  # ten labels of "119.x" ran into each other
     pending = {**result("rhea-h50", 0), "horizon": 50, "generations": 50}
     report.scores([result("a", 477)], tmp_path / "scores.png", ["a", "rhea-h50"], [pending])
     ax = figures["scores.png"].axes[0]

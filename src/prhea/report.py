@@ -457,6 +457,8 @@ def budget_figure(results: list[dict], out: Path) -> None:
         if max(xs) >= 10 * min(xs):
             ax.set_xscale("log")
             ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        else:  # budgets close together: a few ticks, whose labels do not run into each other
+            ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(4))
         ax.xaxis.set_major_formatter(
             matplotlib.ticker.FuncFormatter(
                 lambda x, pos, ax=ax: _tick_label(x, ax.xaxis.get_majorticklocs(), ax.get_xlim())
