@@ -714,7 +714,8 @@ def test_a_grid_runs_on_the_threads_it_is_given(tmp_path, monkeypatch):
     algo = Algo("r", "rhea", horizon=3, generations=1)
     grid = Grid("g", ("Hopper-v5",), (algo,), (0, 1, 2), episodes=1, max_steps=2)
     for cores, workers, expected in ((3, None, (3, [1, 1, 1])), (4, 2, (2, [2, 2, 2]))):
-        pools.clear(), threads_given.clear()
+        pools.clear()
+        threads_given.clear()
         out = tmp_path / f"out{cores}"
         assert len(run_experiment(grid, out, workers=workers, cores=cores)) == 3
         assert (pools[0], threads_given) == expected
