@@ -749,10 +749,12 @@ def _say_oversubscribed(threads: int | None) -> None:
     """A line when --threads asks for more threads than the cores this process may run on
     (taskset, a batch system's allocation): they share the cores, which is slower, and the
     results are the same."""
+    if threads is None:  # before the import: commands without --threads start no faster
+        return
     from prhea.sim.mujoco import default_threads
 
     cores = default_threads()
-    if threads is not None and threads > cores:
+    if threads > cores:
         _say(
             f"prhea: note: --threads {threads} is more than the {cores} core"
             f"{'s' * (cores != 1)} this process may run on: the threads share "
