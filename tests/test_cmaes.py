@@ -113,3 +113,38 @@ def test_nan_fitness_counts_as_worst():
     nan = mean_after(np.nan)
     np.testing.assert_array_equal(nan, mean_after(-np.inf))
     assert not np.array_equal(nan, mean_after(np.inf))
+
+
+@pytest.mark.parametrize("dim", [6, 60])
+def test_pycma_skips_its_repair_only_where_it_would_change_nothing(dim, monkeypatch):
+    """PyCMA tells pycma to skip its per-solution repair when it measured that no step is long
+    enough to be clipped. The run is the one pycma's default gives, bit for bit, with clipped
+    solutions (repaired as a no-op) and with steps far outside the distribution (clipped)."""
+    import prhea.optim.cmaes as cmaes
+
+    def run(seed):
+        es = Run(PyCMA, -np.ones(dim), np.ones(dim), np.random.default_rng(seed))
+        trace = []
+        for generation in range(24):
+            x = es.ask(np.full((1, dim), 0.9) if generation % 7 == 0 else None)
+            if generation % 3 == 1:
+                x[1] = -np.sign(es.state.es.mean)  # a corner far from the mean: clipped step
+            es.tell(x, -np.sum((x - 0.3) ** 2, axis=1))
+            trace.append((np.array(es.state.es.mean), es.state.es.sigma, es.state.es.sm.C.copy()))
+        return trace
+
+    checks, real = [], cmaes._check_points
+
+    def check_points(es, unit):
+        checks.append(real(es, unit))
+        return checks[-1]
+
+    monkeypatch.setattr(cmaes, "_check_points", check_points)
+    fast = run(3)
+    monkeypatch.setattr(cmaes, "_check_points", lambda es, unit: None)
+    default = run(3)
+    for (m1, s1, c1), (m2, s2, c2) in zip(fast, default, strict=True):
+        np.testing.assert_array_equal(m1, m2)
+        assert s1 == s2
+        np.testing.assert_array_equal(c1, c2)
+    assert [] in checks and None in checks  # both paths ran

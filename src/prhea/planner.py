@@ -215,14 +215,16 @@ class Planner:
         best: tuple[float, int, Rollout, np.ndarray, np.ndarray] | None = None
         sim_steps, sim_seconds = 0, 0.0
         for generation in range(cfg.generations):
-            t0 = time.perf_counter()
             if generation == 0 and self.prior is not None:
+                t0 = time.perf_counter()
                 solutions, rollout, steps = self._policy_generation(state)
                 asked = False
             else:
                 injected = self._warm_start if generation == 0 else None
                 solutions, opt_state = optimizer.ask(opt_state, self.rng, injected)
-                rollout = self.model.simulate(state, self.controls.actions(solutions))
+                actions = self.controls.actions(solutions)
+                t0 = time.perf_counter()  # the simulation only, not the optimiser's ask
+                rollout = self.model.simulate(state, actions)
                 steps, asked = rollout.sim_steps, True
             sim_seconds += time.perf_counter() - t0
             sim_steps += steps

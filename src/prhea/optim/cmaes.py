@@ -227,6 +227,22 @@ class _Randn:
         return self.rng.standard_normal(shape)
 
 
+def _check_points(es: Any, unit: list[np.ndarray]) -> list[int] | None:
+    """`check_points` for pycma's `tell`: [] where its repair would leave every solution as it
+    is, None (its default) otherwise. Its default repairs each solution it did not sample (the
+    clipped ones, most of a generation), which is to clip its Mahalanobis step, one vector at
+    a time: a quarter of a Hopper generation's ask and tell, where it changed none. Here the
+    steps of all solutions are measured at once, with a margin far above round-off, so that
+    pycma does the same either way."""
+    if all(x in es.sent_solutions for x in unit):
+        return None  # nothing for it to repair
+    es._try_update_sm_now()  # what its first repair does first
+    dx = (np.asarray(unit) - np.asarray(es.mean)) / es.sigma_vec.scaling
+    norms = np.sqrt(np.sum((dx @ es.sm.B / es.sm.D) ** 2, axis=1)) / es.sigma
+    upper = es.N**0.5 + 2 * es.N / (es.N + 2)  # where `repair_genotype` clips
+    return [] if norms.max() < (1 - 1e-6) * upper else None
+
+
 class PyCMA:
     """pycma's `CMAEvolutionStrategy` behind the same interface (the reference optimiser).
 
@@ -270,7 +286,11 @@ class PyCMA:
             "verb_log": 0,
             "verb_disp": 0,
         }
-        return cma.CMAEvolutionStrategy(np.zeros(problem.dim), 2 * self.config.sigma_scale, options)
+        es = cma.CMAEvolutionStrategy(np.zeros(problem.dim), 2 * self.config.sigma_scale, options)
+        # its data logger serves `cma.fmin` and `plot` only, never ask or tell, and was a
+        # third of the cost of each cycle's deep copy
+        es.logger = None
+        return es
 
     def ask(
         self, state: PyCMAState, rng: np.random.Generator, injected: np.ndarray | None = None
@@ -313,7 +333,7 @@ class PyCMA:
         fitness = np.where(np.isnan(fitness), -np.inf, np.asarray(fitness, dtype=np.float64))
         # pycma minimises and dislikes infinities: map -inf to a very bad finite value.
         cost = np.where(np.isfinite(fitness), -fitness, 1e300)
-        state.es.tell(unit, list(cost))
+        state.es.tell(unit, list(cost), check_points=_check_points(state.es, unit))
         return state
 
     def carry(self, state: PyCMAState) -> Carry:
