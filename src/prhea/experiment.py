@@ -30,7 +30,6 @@ import shutil
 import signal
 import socket
 import threading
-import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -40,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from prhea import clock
 from prhea.config import PlannerSettingsError
 from prhea.files import atomic_write_bytes, directory_kind
 from prhea.grid import (
@@ -320,7 +320,7 @@ def run_job(job: Job, out: Path, threads: int) -> dict[str, Any]:
 
 
 def _run_job_locked(job: Job, out: Path, threads: int) -> dict[str, Any]:
-    started = time.perf_counter()
+    started = clock.running()
     atomic_write_bytes(out / JOB_FILE, json.dumps(job.settings(), indent=1).encode())
     kind = KINDS[job.algo.kind]
     kind.train(job, out, threads)
@@ -355,7 +355,7 @@ def _run_job_locked(job: Job, out: Path, threads: int) -> dict[str, Any]:
         "episodes": episodes,
         "mean": float(scores.mean()),
         "std": float(scores.std()),
-        "wall_s": round(time.perf_counter() - started, 2),
+        "wall_s": round(clock.running() - started, 2),
     }
     atomic_write_bytes(out / "results.json", json.dumps(result, indent=1).encode())
     return result

@@ -11,7 +11,6 @@ import io
 import json
 import os
 import tempfile
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ from typing import TYPE_CHECKING
 import gymnasium as gym
 import numpy as np
 
+from prhea import clock
 from prhea.files import atomic_write_bytes, default_mode
 from prhea.planner import Planner
 
@@ -154,7 +154,7 @@ def play_episode(
         actions, rewards = list(start.actions), [float(r) for r in start.rewards]
         sim_steps, wall_before = start.sim_steps, start.wall_s
         planner.load_state_arrays(start.planner_state)
-    started = time.perf_counter() - wall_before  # moved on by the frames' rendering time
+    started = clock.running() - wall_before  # moved on by the frames' rendering time
     for step in range(len(actions), max_steps):
         plan = planner.plan(planner.model.capture(data))
         action = plan.actions[0]
@@ -162,19 +162,19 @@ def play_episode(
         check_reward(reward, plan.rewards[0], f"step {step}", tolerance)
         planner.advance(1)
         if on_frame is not None:  # a video's frames are not the episode's wall time
-            rendering = time.perf_counter()
+            rendering = clock.running()
             on_frame()
-            started += time.perf_counter() - rendering
+            started += clock.running() - rendering
         actions.append(action)
         rewards.append(float(reward))
         sim_steps += plan.sim_steps
         if on_step is not None:
-            elapsed = time.perf_counter() - started
+            elapsed = clock.running() - started
             on_step(step + 1, float(np.sum(rewards)), sim_steps, sim_steps / max(elapsed, 1e-9))
         if terminated or truncated:
             break
         if on_partial is not None:
-            elapsed = time.perf_counter() - started
+            elapsed = clock.running() - started
             on_partial(
                 PartialEpisode(
                     seed,
@@ -190,7 +190,7 @@ def play_episode(
         actions=np.array(actions, dtype=np.float64).reshape(-1, planner.model.action_dim),
         rewards=np.array(rewards, dtype=np.float64),
         sim_steps=sim_steps,
-        wall_s=time.perf_counter() - started,
+        wall_s=clock.running() - started,
     )
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -28,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from prhea import checkpoint
+from prhea import checkpoint, clock
 from prhea.files import atomic_write_bytes, keep_rows
 from prhea.play import Episode, StepCallback, episode_limit
 from prhea.sim import make_env
@@ -186,18 +185,18 @@ def train_ppo(
     else:
         counters = _restore_training(model, venv, *saved)
         keep_rows(progress_csv, ",".join(PROGRESS_COLUMNS), counters["episodes"])
-    started = time.perf_counter() - counters["wall_s"]
-    state = {"saved_at": time.perf_counter(), "stop": False, "stopped": False}
+    started = clock.running() - counters["wall_s"]
+    state = {"saved_at": clock.running(), "stop": False, "stopped": False}
 
     def save() -> None:
-        counters["wall_s"] = round(time.perf_counter() - started, 3)
+        counters["wall_s"] = round(clock.running() - started, 3)
         _save_training(run_dir / CHECKPOINT, config, model, venv, counters)
-        state["saved_at"] = time.perf_counter()
+        state["saved_at"] = clock.running()
 
     class Progress(BaseCallback):
         def _on_rollout_start(self) -> None:
             # between rollouts the state is whole: the rollout buffer is empty
-            if state["stop"] or time.perf_counter() - state["saved_at"] >= checkpoint_every_s:
+            if state["stop"] or clock.running() - state["saved_at"] >= checkpoint_every_s:
                 save()
                 state["stopped"] = state["stop"]
 
@@ -205,7 +204,7 @@ def train_ppo(
             for info in self.locals["infos"]:
                 if "episode" in info:
                     counters["episodes"] += 1
-                    steps, wall = self.num_timesteps, round(time.perf_counter() - started, 3)
+                    steps, wall = self.num_timesteps, round(clock.running() - started, 3)
                     row = (steps, steps, wall, info["episode"]["r"], counters["episodes"])
                     with open(progress_csv, "a") as f:
                         f.write(",".join(map(str, (*row, info["episode"]["l"]))) + "\n")
@@ -223,7 +222,7 @@ def train_ppo(
             )
         if state["stopped"]:
             return False
-        wall = round(time.perf_counter() - started, 3)
+        wall = round(clock.running() - started, 3)
         save_ppo(run_dir / FILENAME, env_id, model, venv, hp, seed, config["env_kwargs"], wall)
         (run_dir / CHECKPOINT).unlink(missing_ok=True)
         return True
@@ -517,7 +516,7 @@ class PPOAgent:
         obs, _ = self.env.reset(seed=seed)
         if on_frame is not None:
             on_frame()
-        actions, rewards, started = [], [], time.perf_counter()
+        actions, rewards, started = [], [], clock.running()
         for step in range(max_steps or self.episode_limit):
             action = self.act(obs)
             obs, reward, terminated, truncated, _ = self.env.step(action)
@@ -534,7 +533,7 @@ class PPOAgent:
             actions=np.array(actions, dtype=np.float64).reshape(len(actions), -1),
             rewards=np.array(rewards, dtype=np.float64),
             sim_steps=0,
-            wall_s=time.perf_counter() - started,
+            wall_s=clock.running() - started,
         )
 
     def close(self) -> None:

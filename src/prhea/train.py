@@ -23,7 +23,6 @@ import io
 import json
 import math
 import os
-import time
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -34,7 +33,7 @@ from typing import Any, Literal
 import numpy as np
 from gymnasium.wrappers import TimeLimit
 
-from prhea import checkpoint
+from prhea import checkpoint, clock
 from prhea.buffer import ReplayBuffer
 from prhea.config import LearnConfig, MemoryBoundError, PlannerConfig, default_budget
 from prhea.events import ScalarWriter
@@ -512,7 +511,7 @@ class Trainer:
 
         Returns the counters; a SIGINT/SIGTERM checkpoints and returns early."""
         c, cfg = self.counters, self.config
-        started, last_checkpoint = time.perf_counter(), time.perf_counter()
+        started, last_checkpoint = clock.running(), clock.running()
         self._curve_drawn = started
         wall_at_start, cycles_at_start = c.wall_s, c.cycles
         # The objects made so far (JAX's, Gymnasium's, MuJoCo's: about 150,000) stay out of
@@ -529,17 +528,17 @@ class Trainer:
                     ):
                         break
                     self._cycle()
-                    c.wall_s = wall_at_start + time.perf_counter() - started
+                    c.wall_s = wall_at_start + clock.running() - started
                     if progress is not None:
                         progress(c, (c.sim_steps) / max(c.wall_s, 1e-9))
                     due = c.cycles % cfg.checkpoint_every_cycles == 0 or (
-                        time.perf_counter() - last_checkpoint > 60 * cfg.checkpoint_every_minutes
+                        clock.running() - last_checkpoint > 60 * cfg.checkpoint_every_minutes
                     )
                     if stop_requested():
                         break
                     if due:
                         self.save()
-                        last_checkpoint = time.perf_counter()
+                        last_checkpoint = clock.running()
                 self.save()  # under the flag too, so that a second signal cannot cut it short
                 self.draw_curve()
         finally:  # an error in a cycle must not keep the lock, threads or env
@@ -631,7 +630,7 @@ class Trainer:
 
     def _learn(self) -> None:
         cfg, c = self.config, self.counters
-        started = time.perf_counter()
+        started = clock.running()
         obs, actions, returns = self.buffer.sample(
             self.batch_rng, cfg.updates_per_cycle, cfg.batch_size
         )
@@ -642,7 +641,7 @@ class Trainer:
             for name, value in self.target_value.items():
                 value += tau * (learned[name] - value)
         c.updates += cfg.updates_per_cycle
-        c.learn_s += time.perf_counter() - started
+        c.learn_s += clock.running() - started
 
     def _end_episode(self) -> None:
         c = self.counters
@@ -665,12 +664,12 @@ class Trainer:
         c.episode_return, c.episode_length = 0.0, 0
         self.env.reset(seed=self.config.seed + c.episodes)
         self.planner.reset()
-        if time.perf_counter() - self._curve_drawn > CURVE_EVERY_S:
+        if clock.running() - self._curve_drawn > CURVE_EVERY_S:
             self.draw_curve()
 
     def draw_curve(self) -> None:
         draw_curve(self.run_dir / "progress.csv", self.run_dir / "curve.png", self.config.env_id)
-        self._curve_drawn = time.perf_counter()
+        self._curve_drawn = clock.running()
 
     def _append_progress(self, row: dict[str, Any]) -> None:
         line = io.StringIO()
