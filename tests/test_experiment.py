@@ -471,6 +471,41 @@ def test_status_and_time_left_count_an_episode_under_way(tmp_path):
     assert "started, episodes 0/2, episode 1 at step 4 (4.0 so far)" in line
 
 
+def test_time_left_counts_a_long_running_planner_job_at_its_own_pace(tmp_path):
+    """Ant's RHEA H=50 steps cost three times its H=20 steps or more: once a planner's job
+    has run for ten minutes, its work left is counted at its own pace, not the grid's."""
+    from prhea.experiment import Algo, Job, TimeLeft
+
+    algo = Algo("r", "rhea", horizon=5, generations=2)
+    quick, slow = (Job("Hopper-v5", algo, seed, 2, 10) for seed in (0, 1))  # 1200 at most
+    (tmp_path / quick.key / "episodes").mkdir(parents=True)
+    episode = {"sim_steps": 300, "wall_s": 10.0}
+    (tmp_path / quick.key / "episodes" / "episode0.json").write_text(json.dumps(episode))
+    episodes = tmp_path / slow.key / "episodes"
+    episodes.mkdir(parents=True)
+    header = json.dumps({"seed": 10001, "sim_steps": 480, "wall_s": 640.0}).encode()
+    np.savez(
+        episodes / "episode0.partial.npz",
+        header=np.frombuffer(header, np.uint8),
+        rewards=np.ones(4),
+        actions=np.zeros((4, 3)),
+    )
+    time_left = TimeLeft([quick, slow], tmp_path)
+    w = time_left.step_seconds["Hopper-v5"]
+    speed = time_left.recorded_speed()
+    assert speed == pytest.approx((300 + 480) * w / 650)
+    done, left = time_left.work()
+    assert done == pytest.approx((300 + 480) * w)
+    # quick (10 s of record) at the grid's speed: one more 300-step episode
+    assert left[quick.key] == pytest.approx(300 * w)
+    # slow: past its expected 300 steps, so up to its bound, then one more expected
+    # episode, all at its own pace: 640 s for 480 w, 1.6 times the grid's
+    pace = 640 * speed / (480 * w)
+    assert pace == pytest.approx(1.6)
+    assert left[slow.key] == pytest.approx(((1200 - 480) + 300) * w * pace)
+    assert time_left.seconds(slots=1) == pytest.approx((300 * w + left[slow.key]) / speed)
+
+
 def test_time_left_weighs_ppo_training_by_its_own_wall_time_per_step(tmp_path):
     from prhea.experiment import Algo, Job, TimeLeft
     from prhea.timeleft import PPO_STEP_SECONDS

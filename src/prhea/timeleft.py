@@ -199,6 +199,8 @@ JobRow = tuple[Job, JobFiles, float]  # a job, its files, its unplayed episodes'
 # Wall seconds per PPO training step before a grid's own PPO jobs record any: SB3's `learn`
 # ran at 791 env steps/s on the Zoo's Hopper settings, one core (benchmarks/ppo_library.py).
 PPO_STEP_SECONDS = 1 / 791
+# a planner's job that has run this long counts its work left at its own pace (`work`)
+OWN_PACE_AFTER_S = 600.0
 
 
 class TimeLeft:
@@ -256,16 +258,39 @@ class TimeLeft:
 
     def work(self, rows: list[JobRow] | None = None) -> tuple[float, dict[str, float]]:
         """(work done, each job's work left), in seconds of raw MuJoCo on one core, from
-        `rows` (`jobs_files()`, read now if not given)."""
+        `rows` (`jobs_files()`, read now if not given).
+
+        A planner's job that has run for `OWN_PACE_AFTER_S` or more counts its work left at
+        its own pace: the task's cost per step is measured on ordinary states, and some
+        planners' states cost far more (Ant's RHEA H=50 rollouts, 50 steps of random
+        actions, simulate at a third of the speed of its H=20 ones or less), which the
+        grid's speed would not show until the job finished."""
         rows = rows if rows is not None else self.jobs_files()
+        _, done_by_job, left = self._tally(rows)
+        speed = self.recorded_speed(rows)
+        for job, files, _ in rows:
+            own = done_by_job[job.key]
+            if (
+                speed
+                and self.costs[job.key].training == 0
+                and files.wall_s >= OWN_PACE_AFTER_S
+                and own > 0
+            ):
+                left[job.key] *= files.wall_s * speed / own
+        return sum(done_by_job.values()), left
+
+    def _tally(self, rows: list[JobRow]) -> tuple[float, dict[str, float], dict[str, float]]:
+        """(work done, each job's work done, each job's work left) at the tasks' costs per
+        step, without `work`'s own-pace correction."""
         ppo = self.ppo_step_work(rows)
-        done, left = 0.0, {}
+        done, done_by_job, left = 0.0, {}, {}
         for job, files, per_episode in rows:
             cost, weight = self.costs[job.key], self.step_seconds[job.task]
             train_weight = ppo if job.algo.kind == "ppo" else weight
             trained = min(files.trained, cost.training)
             under_way = files.partial[1] if files.partial else 0  # the partial episode's steps
-            done += train_weight * trained + weight * (sum(files.played) + under_way)
+            done_by_job[job.key] = train_weight * trained + weight * (sum(files.played) + under_way)
+            done += done_by_job[job.key]
             episodes_left = max(0, cost.episodes - len(files.played))
             playing = episodes_left * per_episode
             if under_way and episodes_left:
@@ -278,7 +303,7 @@ class TimeLeft:
                 if files.finished
                 else train_weight * (cost.training - trained) + weight * playing
             )
-        return done, left
+        return done, done_by_job, left
 
     def ppo_step_work(self, rows: list[JobRow]) -> float:
         """The work of one PPO training step: the wall seconds per step of the grid's PPO
@@ -331,7 +356,7 @@ class TimeLeft:
     def recorded_speed(self, rows: list[JobRow] | None = None) -> float | None:
         """Work per wall second of one job, over all the work the files record."""
         rows = self._everything(rows if rows is not None else self.jobs_files())
-        done, _ = self.work(rows)
+        done = self._tally(rows)[0]
         wall = sum(files.wall_s for _, files, _ in rows)
         return done / wall if wall > 0 else None
 
