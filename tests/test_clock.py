@@ -8,8 +8,6 @@ import time
 
 import pytest
 
-from prhea import clock
-
 SLEEPER = """
 import sys, time
 from prhea import clock
@@ -49,15 +47,60 @@ def test_a_running_process_counts_all_of_its_time():
     assert abs(running - wall) < 0.05
 
 
-def test_a_late_tick_without_sigcont_is_not_a_stop(monkeypatch):
-    """A tick held up by a long call that holds the GIL leaves a gap, but no SIGCONT comes:
-    the gap is not counted, and a SIGCONT long after it does not claim it."""
-    state = {"stopped": 0.0, "gap": (0.0, -clock.CLAIM), "continued": -clock.CLAIM}
-    monkeypatch.setattr(clock, "_state", state)
-    now = time.perf_counter()
-    state["gap"] = (3.0, now - 2 * clock.CLAIM)  # seen long ago, never confirmed
-    clock._on_continue(signal.SIGCONT, None)
-    assert clock.stopped_seconds() == 0.0
-    state["gap"] = (3.0, time.perf_counter())  # seen just now: this SIGCONT is its end
-    clock._on_continue(signal.SIGCONT, None)
-    assert clock.stopped_seconds() == 3.0
+HOLDER = """
+import sys, time
+from prhea import clock
+a, b = clock.running(), time.perf_counter()
+print("ready", flush=True)
+time.sleep(1.0)
+sys.setswitchinterval(100.0)  # the loop below keeps the GIL: the watcher's ticks are late
+t = time.perf_counter()
+while time.perf_counter() - t < 3.0:
+    pass
+sys.setswitchinterval(0.005)
+time.sleep(1.0)
+print(clock.running() - a, time.perf_counter() - b, clock.stopped_seconds(), flush=True)
+"""
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="POSIX signals")
+def test_late_ticks_and_a_stray_sigcont_are_not_stops():
+    """A call that holds the GIL delays the watcher's ticks, and a SIGCONT sent to a running
+    process (`bg`, `kill -CONT`) ends no stop: neither is subtracted."""
+    child = subprocess.Popen([sys.executable, "-c", HOLDER], stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "ready"
+    time.sleep(0.3)
+    os.kill(child.pid, signal.SIGCONT)  # while it sleeps
+    out, _ = child.communicate(timeout=120)
+    running, wall, stopped = map(float, out.split())
+    assert stopped == 0.0
+    assert abs(running - wall) < 0.05
+
+
+LOOPER = """
+import time
+from prhea import clock
+a, b = clock.running(), time.perf_counter()
+print("ready", flush=True)
+last, back = a, 0.0
+while time.perf_counter() - b < 4.5:
+    now = clock.running()
+    back, last = min(back, now - last), now
+print(back, clock.running() - a, time.perf_counter() - b, flush=True)
+"""
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="POSIX signals")
+def test_the_clock_never_runs_backwards_over_a_stop():
+    """A reading just after the process goes on already has the stop left out: an interval
+    that starts there is not short by the stop."""
+    child = subprocess.Popen([sys.executable, "-c", LOOPER], stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "ready"
+    time.sleep(1.0)
+    os.kill(child.pid, signal.SIGSTOP)
+    time.sleep(2.5)
+    os.kill(child.pid, signal.SIGCONT)
+    out, _ = child.communicate(timeout=60)
+    back, running, wall = map(float, out.split())
+    assert back > -0.05
+    assert wall - 2.7 < running < wall - 2.2

@@ -27,6 +27,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+from prhea import clock
 from prhea.config import PlannerConfig
 from prhea.evaluate import PlannerAgent
 from prhea.sim import SimState
@@ -307,21 +308,21 @@ def run_training_bench(
         marks: dict[str, Any] = {}
 
         def after_cycle(counters, rate) -> None:
-            now = time.perf_counter()
+            now = clock.running()
             if marks:
                 totals["training_s"] += now - marks["left"]
             else:  # the end of the warm-up cycle
                 marks.update(steps=counters.sim_steps, learn_s=counters.learn_s)
             state = model.capture(trainer.env.unwrapped.data)
-            t0 = time.perf_counter()
+            t0 = clock.running()
             for _ in range(planner.config.generations):
                 actions = random_sequences(planner.controls, rows, rng)
                 totals["raw_steps"] += raw.run(state, actions)
-            totals["raw_s"] += time.perf_counter() - t0
+            totals["raw_s"] += clock.running() - t0
             marks["counters"] = counters
             if progress is not None:
                 progress()
-            marks["left"] = time.perf_counter()
+            marks["left"] = clock.running()
 
         try:
             trainer.run(progress=after_cycle, stop_after_cycles=cycles + 1)

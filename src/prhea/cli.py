@@ -22,7 +22,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
-import numpy as np
+from prhea import clock
+
+# before numpy, whose BLAS starts threads: every thread made from here on inherits the
+# clock's block of SIGCONT, so that the end of a stop waits for it (`prhea.clock`)
+clock.start()
+
+import numpy as np  # noqa: E402
 
 # Offscreen rendering (videos) needs a GL backend chosen before MuJoCo loads one.
 os.environ.setdefault("MUJOCO_GL", "egl")

@@ -6,12 +6,18 @@ but `time.perf_counter` goes on counting: a job paused for an hour read an hour 
 the time-left estimates, which are made from these times, read it too. Suspend is not the
 problem: the monotonic clock stops while the machine sleeps.
 
-`running()` is `time.perf_counter()` less the stops seen so far. A stop is seen by a daemon
-thread that ticks every `TICK` seconds and finds a gap on waking, and confirmed by the
-SIGCONT the kernel delivers when the process goes on, so that a tick held up for another
-reason (a long call holding the GIL) is never taken for a stop. Where no SIGCONT handler can
-be installed (a thread other than the main one starts the clock), stops count as running
-time, as before.
+`running()` is `time.perf_counter()` less the stops seen so far. The kernel makes SIGCONT
+pending when a stopped process goes on, before any of its threads runs again. `start()`
+blocks SIGCONT in the calling thread (the CLI calls it first thing, so that every thread
+made later, and every process it spawns, inherits the block), so that it stays pending
+until `running()`, or a daemon thread that ticks every `TICK` seconds, takes it: the stop
+is the time since that thread's last tick. A reading therefore never holds a stop that is
+not yet subtracted, and a late tick with no SIGCONT (a long call that held the GIL) is not
+a stop. A SIGCONT sent to a running process (`bg`, `kill -CONT`) counts only where it comes
+during a call that holds the GIL for more than `GAP` seconds. Where SIGCONT cannot be
+blocked first (no POSIX signals, a handler of someone else's, the clock started in another
+thread than the main one, or a thread made before `start` that takes the signal), a stop
+counts as running time, as it did before.
 """
 
 from __future__ import annotations
@@ -21,18 +27,44 @@ import threading
 import time
 
 TICK = 0.2  # seconds between the watcher's ticks
-CLAIM = 5.0  # a gap and a SIGCONT more than this far apart are not the same stop
-_lock = threading.RLock()  # reentrant: the SIGCONT handler may run inside `running`
-_state = {"stopped": 0.0, "gap": (0.0, -CLAIM), "continued": -CLAIM}
+GAP = 10 * TICK  # a stop shorter than this is not looked for
+_lock = threading.Lock()
+_state = {"stopped": 0.0, "tick": 0.0}
 _started = False
+_watching = False
+
+
+def start() -> None:
+    """Block SIGCONT in this thread and start watching for stops (once; where possible)."""
+    global _started, _watching
+    with _lock:
+        if _started:
+            return
+        _started = True
+        if threading.current_thread() is not threading.main_thread():
+            return
+        try:
+            if signal.getsignal(signal.SIGCONT) not in (signal.SIG_DFL, signal.SIG_IGN):
+                return  # someone else's (None: installed from C): it gets the signal
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGCONT})
+        except (ValueError, OSError, AttributeError):  # no POSIX signals, or not here
+            return
+        _state["tick"] = time.perf_counter()
+        _watching = True
+    threading.Thread(target=_watch, name="prhea-clock", daemon=True).start()
 
 
 def running() -> float:
     """Seconds on `time.perf_counter`'s scale, less the time the process was stopped."""
     if not _started:
-        _start()
+        start()
+    if not _watching:
+        return time.perf_counter()
     with _lock:
-        return time.perf_counter() - _state["stopped"]
+        now = time.perf_counter()  # before the look: a stop after it is after this reading
+        if _take_stop():
+            now = time.perf_counter()
+        return now - _state["stopped"]
 
 
 def stopped_seconds() -> float:
@@ -41,46 +73,23 @@ def stopped_seconds() -> float:
         return _state["stopped"]
 
 
-def _start() -> None:
-    global _started
-    with _lock:
-        if _started:
-            return
-        _started = True
-    if threading.current_thread() is not threading.main_thread():
-        return
-    try:
-        previous = signal.signal(signal.SIGCONT, _on_continue)
-    except (ValueError, OSError, AttributeError):  # not the main interpreter; no SIGCONT
-        return
-    if previous not in (signal.SIG_DFL, signal.SIG_IGN, None):  # someone else's: keep theirs
-        signal.signal(signal.SIGCONT, previous)
-        return
-    threading.Thread(target=_watch, name="prhea-clock", daemon=True).start()
+def _take_stop() -> bool:
+    """Under the lock: whether a SIGCONT was pending; if so, it is taken, and the time since
+    the watcher's last tick is a stop, where it is longer than `GAP`."""
+    if signal.SIGCONT not in signal.sigpending():
+        return False
+    signal.sigwait({signal.SIGCONT})  # pending: returns at once, and takes it
+    now = time.perf_counter()
+    gap = now - _state["tick"] - TICK
+    if gap > GAP:
+        _state["stopped"] += gap
+    _state["tick"] = now
+    return True
 
 
 def _watch() -> None:
-    last = time.perf_counter()
     while True:
         time.sleep(TICK)
-        now = time.perf_counter()
-        gap = now - last - TICK
-        last = now
-        if gap > 10 * TICK:
-            with _lock:
-                if now - _state["continued"] < CLAIM:  # its SIGCONT came first
-                    _state["stopped"] += gap
-                    _state["continued"] = -CLAIM
-                else:
-                    _state["gap"] = (gap, now)
-
-
-def _on_continue(signum: int, frame: object) -> None:
-    now = time.perf_counter()
-    with _lock:
-        gap, seen = _state["gap"]
-        if now - seen < CLAIM:  # the watcher saw the gap first
-            _state["stopped"] += gap
-            _state["gap"] = (0.0, -CLAIM)
-        else:
-            _state["continued"] = now
+        with _lock:  # a SIGCONT after an on-time tick ended no stop: it is taken unused
+            if not _take_stop():
+                _state["tick"] = time.perf_counter()
