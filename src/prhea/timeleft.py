@@ -266,7 +266,7 @@ class TimeLeft:
         actions, simulate at a third of the speed of its H=20 ones or less), which the
         grid's speed would not show until the job finished."""
         rows = rows if rows is not None else self.jobs_files()
-        _, done_by_job, left = self._tally(rows)
+        done_by_job, left = self._tally(rows)
         speed = self.recorded_speed(rows)
         for job, files, _ in rows:
             own = done_by_job[job.key]
@@ -279,18 +279,17 @@ class TimeLeft:
                 left[job.key] *= files.wall_s * speed / own
         return sum(done_by_job.values()), left
 
-    def _tally(self, rows: list[JobRow]) -> tuple[float, dict[str, float], dict[str, float]]:
-        """(work done, each job's work done, each job's work left) at the tasks' costs per
-        step, without `work`'s own-pace correction."""
+    def _tally(self, rows: list[JobRow]) -> tuple[dict[str, float], dict[str, float]]:
+        """(each job's work done, each job's work left) at the tasks' costs per step, without
+        `work`'s own-pace correction."""
         ppo = self.ppo_step_work(rows)
-        done, done_by_job, left = 0.0, {}, {}
+        done_by_job, left = {}, {}
         for job, files, per_episode in rows:
             cost, weight = self.costs[job.key], self.step_seconds[job.task]
             train_weight = ppo if job.algo.kind == "ppo" else weight
             trained = min(files.trained, cost.training)
             under_way = files.partial[1] if files.partial else 0  # the partial episode's steps
             done_by_job[job.key] = train_weight * trained + weight * (sum(files.played) + under_way)
-            done += done_by_job[job.key]
             episodes_left = max(0, cost.episodes - len(files.played))
             playing = episodes_left * per_episode
             if under_way and episodes_left:
@@ -303,7 +302,7 @@ class TimeLeft:
                 if files.finished
                 else train_weight * (cost.training - trained) + weight * playing
             )
-        return done, done_by_job, left
+        return done_by_job, left
 
     def ppo_step_work(self, rows: list[JobRow]) -> float:
         """The work of one PPO training step: the wall seconds per step of the grid's PPO
@@ -356,7 +355,7 @@ class TimeLeft:
     def recorded_speed(self, rows: list[JobRow] | None = None) -> float | None:
         """Work per wall second of one job, over all the work the files record."""
         rows = self._everything(rows if rows is not None else self.jobs_files())
-        done = self._tally(rows)[0]
+        done = sum(self._tally(rows)[0].values())
         wall = sum(files.wall_s for _, files, _ in rows)
         return done / wall if wall > 0 else None
 

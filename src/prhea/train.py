@@ -511,7 +511,7 @@ class Trainer:
 
         Returns the counters; a SIGINT/SIGTERM checkpoints and returns early."""
         c, cfg = self.counters, self.config
-        started, last_checkpoint = clock.running(), clock.running()
+        started = last_checkpoint = clock.running()
         self._curve_drawn = started
         wall_at_start, cycles_at_start = c.wall_s, c.cycles
         # The objects made so far (JAX's, Gymnasium's, MuJoCo's: about 150,000) stay out of
